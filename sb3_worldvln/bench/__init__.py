@@ -1,0 +1,27 @@
+"""``sb3-worldvln bench``: throughput benchmarks that print a table and write JSON records.
+
+Each benchmark is a module here with ``add_arguments(parser)`` and ``run(args) -> int``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+
+BENCHMARKS: dict[str, tuple[str, str]] = {
+    "render": ("sb3_worldvln.bench.render", "renderer frames/s against the numpy reference"),
+    "env": ("sb3_worldvln.bench.env", "batched vs Dummy vs Subproc VecEnv segments/s"),
+}
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    sub = parser.add_subparsers(dest="benchmark", required=True, metavar="BENCHMARK")
+    for name, (module_name, help_text) in BENCHMARKS.items():
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        p.set_defaults(_bench_module=module_name)
+        p.add_argument("--json", metavar="FILE", help="write the records as a JSON list to FILE")
+        importlib.import_module(module_name).add_arguments(p)
+
+
+def run(args: argparse.Namespace) -> int:
+    return int(importlib.import_module(args._bench_module).run(args) or 0)

@@ -1,0 +1,58 @@
+"""Helpers shared by the benchmarks: timing, table printing, JSON records."""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+import time
+from collections.abc import Callable, Sequence
+
+
+def best_rate(fn: Callable[[], int], min_time_s: float = 0.5, repeats: int = 3) -> float:
+    """Items per second of ``fn`` (which returns how many items it processed), best of ``repeats``.
+
+    Each repeat runs ``fn`` until at least ``min_time_s`` has passed. Best-of is used because this
+    machine is shared: slow outliers are interference, not the code.
+    """
+    fn()  # warm-up (JIT compilation, caches)
+    best = 0.0
+    for _ in range(repeats):
+        items = 0
+        start = time.perf_counter()
+        while True:
+            items += fn()
+            elapsed = time.perf_counter() - start
+            if elapsed >= min_time_s:
+                break
+        best = max(best, items / elapsed)
+    return best
+
+
+def print_table(records: Sequence[dict], columns: Sequence[str]) -> None:
+    rows = [[_fmt(r.get(c)) for c in columns] for r in records]
+    widths = [max(len(c), *(len(row[i]) for row in rows)) for i, c in enumerate(columns)]
+    print("  ".join(c.rjust(w) for c, w in zip(columns, widths)))
+    for row in rows:
+        print("  ".join(v.rjust(w) for v, w in zip(row, widths)))
+
+
+def write_json(path: str | None, records: Sequence[dict]) -> None:
+    """Write ``records`` atomically (a crash never leaves a half-written file)."""
+    if not path:
+        return
+    directory = os.path.dirname(os.path.abspath(path))
+    os.makedirs(directory, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=directory, suffix=".tmp")
+    with os.fdopen(fd, "w") as f:
+        json.dump(list(records), f, indent=2)
+    os.replace(tmp, path)
+    print(f"wrote {path}")
+
+
+def _fmt(value) -> str:
+    if isinstance(value, float):
+        return f"{value:,.1f}"
+    if isinstance(value, (list, tuple)):
+        return "x".join(str(v) for v in value)
+    return str(value)
