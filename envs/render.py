@@ -1,0 +1,480 @@
+"""Batched analytic ray casting of :mod:`~sb3_worldvln.envs.scene` scenes: (B, H, W, 3) uint8 frames.
+
+Image model (every backend and both references implement exactly this):
+
+* Camera: pinhole at the pose's (x, y, z), looking along yaw (counter-clockwise from +x) pitched by
+  ``pitch_deg``; horizontal field of view ``fov_deg``; image u to the right, v down. The ray of
+  pixel (row i, column j) goes through the pixel centre ``(j + 0.5 - W / 2, i + 0.5 - H / 2)``.
+* Surfaces: the ground plane z = 0 (seen from above only), boxes, vertical cylinders with caps,
+  spheres (inner faces are visible from inside a box, cylinder or sphere, so rooms can be drawn as
+  boxes) and single-sided horizontal discs seen from above, drawn ``DISC_LIFT`` above their z so a
+  pad lying on the ground wins over it. The nearest hit further than ``T_MIN`` wins.
+* Primitives are clipped at ``fog_end`` (they would be fully fogged there anyway); the ground is not.
+  This is what makes per-camera culling exact: a primitive whose bounding sphere lies beyond
+  ``fog_end`` or outside the view frustum cannot change a pixel.
+* Colour: albedo (primitive colour; on the ground the road colour inside a road rectangle, else the
+  ground colour times ``1 + contrast`` or ``1 - contrast`` on a checker of ``ground_tile`` metres)
+  times ``ambient + (1 - ambient) * max(0, n . light_dir)`` with n the normal facing the ray, then
+  linear fog to ``fog_colour`` from ``fog_start`` to ``fog_end`` (Euclidean distance along the ray).
+  Rays that hit nothing get the sky: ``horizon + (zenith - horizon) * clip(d_z, 0, 1)``.
+* uint8 conversion: ``int(clip(c, 0, 1) * 255 + 0.5)``.
+
+Backends: ``"numba"`` (the default, ``"auto"``) is one fused parallel kernel: per camera it culls the
+primitives against the frustum and the fog distance, then splits the image into 8 x 8 pixel tiles,
+culls again per tile and traces, shades and writes each pixel. ``"numpy"`` is the plain vectorised
+reference (:func:`~sb3_worldvln.envs.render_reference.render_numpy`), kept as the speed baseline.
+``"cuda"`` runs the same per-pixel code as a numba.cuda kernel where a CUDA GPU is present.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+from numba import njit, prange
+from sb3_worldvln.envs.render_reference import (
+    DISC_LIFT,
+    FAR,
+    PARALLEL_EPS,
+    T_MIN,
+    camera_frames,
+    focal_length,
+    render_numpy,
+)
+from sb3_worldvln.envs.scene import PRIM_BOX, PRIM_CYLINDER, PRIM_DISC, PRIM_SPHERE, Scene, SceneBatch
+
+BACKENDS = ("auto", "numba", "numpy", "cuda")
+TILE = 8  # pixels: side of the square tiles the numba kernel culls primitives for
+
+
+class Renderer:
+    """Renders batches of camera poses in packed scenes.
+
+    :param height, width: frame size, pixels (1 to 4096).
+    :param fov_deg: horizontal field of view, degrees (1 to 179).
+    :param pitch_deg: camera pitch, degrees (-89 to 89; negative looks down).
+    :param backend: ``"auto"`` (= ``"numba"``), ``"numba"``, ``"numpy"`` or ``"cuda"``.
+    """
+
+    def __init__(
+        self, height: int = 64, width: int = 64, fov_deg: float = 90.0, pitch_deg: float = -15.0,
+        backend: str = "auto",
+    ) -> None:
+        for name, value in (("height", height), ("width", width)):
+            if not (isinstance(value, (int, np.integer)) and 1 <= value <= 4096):
+                raise ValueError(f"{name}={value!r} must be an integer in [1, 4096]")
+        if not 1.0 <= fov_deg <= 179.0:
+            raise ValueError(f"fov_deg={fov_deg!r} must be in [1, 179] degrees")
+        if not -89.0 <= pitch_deg <= 89.0:
+            raise ValueError(f"pitch_deg={pitch_deg!r} must be in [-89, 89] degrees")
+        if backend not in BACKENDS:
+            raise ValueError(f"backend={backend!r} is not valid; choose one of {BACKENDS}")
+        if backend == "cuda" and not cuda_available():
+            raise RuntimeError("backend='cuda' needs numba.cuda and a CUDA GPU; none is available here")
+        self.height, self.width = int(height), int(width)
+        self.fov_deg, self.pitch_deg = float(fov_deg), float(pitch_deg)
+        self.backend = "numba" if backend == "auto" else backend
+        self.focal = focal_length(self.width, self.fov_deg)
+        self._scene_cache: tuple[Scene, SceneBatch] | None = None
+        self._orders: dict[int, np.ndarray] = {}
+
+    def render(self, batch: SceneBatch, scene_index: np.ndarray, poses: np.ndarray) -> np.ndarray:
+        """Render one frame per camera.
+
+        :param batch: the packed scenes.
+        :param scene_index: (B,) int, the scene each camera is in (0 to ``batch.num_scenes - 1``).
+        :param poses: (B, 4) float (x, y, z, yaw): metres and radians, world frame.
+        :return: (B, H, W, 3) uint8 RGB frames.
+        """
+        scene_index, poses = self._check(batch, scene_index, poses)
+        n_cams = poses.shape[0]
+        out = np.empty((n_cams, self.height, self.width, 3), np.uint8)
+        if n_cams == 0:
+            return out
+        cams = camera_frames(poses, self.pitch_deg)
+        if self.backend == "numpy":
+            return render_numpy(batch, scene_index, cams, self.height, self.width, self.focal)
+        if self.backend == "cuda":
+            from sb3_worldvln.envs.render_cuda import render_cuda
+
+            return render_cuda(batch, scene_index, cams, self.height, self.width, self.focal)
+        n_tiles = _cdiv(self.height, TILE) * _cdiv(self.width, TILE)
+        _render_kernel(
+            batch.prim_kind, batch.prim_params, batch.prim_colour, batch.offsets, batch.roads,
+            batch.road_offsets, batch.ground_colour, batch.road_colour, batch.sky_horizon,
+            batch.sky_zenith, batch.fog_colour, batch.light_dir, batch.scalars, scene_index, cams,
+            self.focal, self._task_order(n_cams * n_tiles), out,
+        )
+        return out
+
+    def render_scene(self, scene: Scene, poses: np.ndarray) -> np.ndarray:
+        """Render (B, 4) poses in one scene: (B, H, W, 3) uint8. The packed scene is cached."""
+        if self._scene_cache is None or self._scene_cache[0] is not scene:
+            self._scene_cache = (scene, SceneBatch.pack([scene]))
+        poses = np.asarray(poses)
+        n_cams = poses.shape[0] if poses.ndim == 2 else -1
+        return self.render(self._scene_cache[1], np.zeros(max(n_cams, 0), np.int64), poses)
+
+    def _check(self, batch: SceneBatch, scene_index, poses) -> tuple[np.ndarray, np.ndarray]:
+        if not isinstance(batch, SceneBatch):
+            raise TypeError(f"batch must be a SceneBatch (see SceneBatch.pack), got {type(batch).__name__}")
+        poses = np.asarray(poses)
+        if poses.ndim != 2 or poses.shape[1] != 4:
+            raise ValueError(f"poses must have shape (B, 4) = (x, y, z, yaw), got {poses.shape}")
+        if not np.issubdtype(poses.dtype, np.number) or not np.isfinite(poses).all():
+            raise ValueError("poses must be finite numbers (got NaN, inf or a non-numeric dtype)")
+        scene_index = np.asarray(scene_index)
+        if scene_index.shape != (poses.shape[0],):
+            raise ValueError(f"scene_index must have shape (B,) = ({poses.shape[0]},), "
+                             f"got {scene_index.shape}")
+        if scene_index.size and not np.issubdtype(scene_index.dtype, np.integer):
+            raise ValueError(f"scene_index must be integers, got dtype {scene_index.dtype}")
+        if scene_index.size and (scene_index.min() < 0 or scene_index.max() >= batch.num_scenes):
+            raise ValueError(f"scene_index values must be in [0, {batch.num_scenes - 1}], got "
+                             f"min {scene_index.min()}, max {scene_index.max()}")
+        return scene_index.astype(np.int64), np.ascontiguousarray(poses, np.float64)
+
+    def _task_order(self, n_tasks: int) -> np.ndarray:
+        # numba splits a prange into one contiguous chunk per thread; shuffling the tiles spreads
+        # cheap (sky) and expensive (cluttered) tiles evenly over the threads.
+        order = self._orders.get(n_tasks)
+        if order is None:
+            order = np.random.default_rng(0).permutation(n_tasks).astype(np.int64)
+            self._orders[n_tasks] = order
+        return order
+
+
+def cuda_available() -> bool:
+    """Whether numba.cuda can see a CUDA GPU (False, never an error, where CUDA is absent)."""
+    try:
+        from numba import cuda
+
+        return bool(cuda.is_available())
+    except Exception:  # noqa: BLE001 - a broken CUDA install means "not available"
+        return False
+
+
+def _cdiv(a: int, b: int) -> int:
+    return -(-a // b)
+
+
+# ---------------------------------------------------------------------------------------------
+# numba kernel. The helpers are plain @njit functions (inlined by LLVM into the kernel).
+
+
+@njit(cache=True, fastmath=True)
+def _bounding_sphere(kind, q):
+    """(centre x, y, z, radius) of one primitive's bounding sphere."""
+    x, y, z = float(q[0]), float(q[1]), float(q[2])
+    if kind == PRIM_BOX:
+        return x, y, z, math.sqrt(float(q[3]) ** 2 + float(q[4]) ** 2 + float(q[5]) ** 2)
+    if kind == PRIM_CYLINDER:
+        hz = 0.5 * (float(q[3]) - z)
+        return x, y, z + hz, math.sqrt(float(q[4]) ** 2 + hz * hz)
+    if kind == PRIM_DISC:
+        return x, y, z + DISC_LIFT, float(q[3])
+    return x, y, z, float(q[3])
+
+
+@njit(cache=True, fastmath=True)
+def _hit(kind, q, ox, oy, oz, dx, dy, dz):
+    """Nearest hit distance > T_MIN (FAR on a miss) and a face code for :func:`_normal`."""
+    if kind == PRIM_BOX:
+        t_near, t_far, ax_near, ax_far = -FAR, FAR, 0, 0
+        for a in range(3):
+            o_a = ox if a == 0 else (oy if a == 1 else oz)
+            d_a = dx if a == 0 else (dy if a == 1 else dz)
+            lo = q[a] - q[3 + a]
+            hi = q[a] + q[3 + a]
+            if abs(d_a) < PARALLEL_EPS:
+                if o_a < lo or o_a > hi:
+                    return FAR, 0
+                continue
+            inv = 1.0 / d_a
+            t1 = (lo - o_a) * inv
+            t2 = (hi - o_a) * inv
+            if t1 > t2:
+                t1, t2 = t2, t1
+            if t1 > t_near:
+                t_near, ax_near = t1, a
+            if t2 < t_far:
+                t_far, ax_far = t2, a
+        if t_far < t_near:
+            return FAR, 0
+        if t_near > T_MIN:
+            return t_near, ax_near
+        if t_far > T_MIN:
+            return t_far, ax_far
+        return FAR, 0
+    if kind == PRIM_CYLINDER:
+        r = q[4]
+        rx = ox - q[0]
+        ry = oy - q[1]
+        t = FAR
+        face = 0
+        a = dx * dx + dy * dy
+        if a > PARALLEL_EPS:
+            b = rx * dx + ry * dy
+            c = rx * rx + ry * ry - r * r
+            disc = b * b - a * c
+            if disc >= 0.0:
+                s = math.sqrt(disc)
+                t0 = (-b - s) / a
+                zt = oz + t0 * dz
+                if t0 > T_MIN and q[2] <= zt <= q[3]:
+                    t = t0
+                else:
+                    t1 = (-b + s) / a
+                    zt = oz + t1 * dz
+                    if t1 > T_MIN and q[2] <= zt <= q[3]:
+                        t = t1
+        if abs(dz) > PARALLEL_EPS:
+            for zc in (q[2], q[3]):
+                tc = (zc - oz) / dz
+                if T_MIN < tc < t:
+                    hx = rx + tc * dx
+                    hy = ry + tc * dy
+                    if hx * hx + hy * hy <= r * r:
+                        t = tc
+                        face = 1
+        return t, face
+    if kind == PRIM_SPHERE:
+        cx = ox - q[0]
+        cy = oy - q[1]
+        cz = oz - q[2]
+        b = cx * dx + cy * dy + cz * dz
+        c = cx * cx + cy * cy + cz * cz - q[3] * q[3]
+        disc = b * b - c
+        if disc < 0.0:
+            return FAR, 0
+        s = math.sqrt(disc)
+        t = -b - s
+        if t <= T_MIN:
+            t = -b + s
+            if t <= T_MIN:
+                return FAR, 0
+        return t, 0
+    # PRIM_DISC
+    if dz >= -PARALLEL_EPS:
+        return FAR, 0
+    t = (q[2] + DISC_LIFT - oz) / dz
+    if t <= T_MIN:
+        return FAR, 0
+    hx = ox + t * dx - q[0]
+    hy = oy + t * dy - q[1]
+    if hx * hx + hy * hy > q[3] * q[3]:
+        return FAR, 0
+    return t, 0
+
+
+@njit(cache=True, fastmath=True)
+def _normal(kind, face, q, ox, oy, oz, dx, dy, dz, t):
+    """Unit normal at the hit, facing the ray."""
+    nx = 0.0
+    ny = 0.0
+    nz = 0.0
+    if kind == PRIM_BOX:
+        d_a = dx if face == 0 else (dy if face == 1 else dz)
+        v = -1.0 if d_a > 0 else 1.0
+        if face == 0:
+            nx = v
+        elif face == 1:
+            ny = v
+        else:
+            nz = v
+        return nx, ny, nz
+    if kind == PRIM_CYLINDER:
+        if face == 1:
+            return 0.0, 0.0, (-1.0 if dz > 0 else 1.0)
+        nx = (ox + t * dx - q[0]) / q[4]
+        ny = (oy + t * dy - q[1]) / q[4]
+    elif kind == PRIM_SPHERE:
+        nx = (ox + t * dx - q[0]) / q[3]
+        ny = (oy + t * dy - q[1]) / q[3]
+        nz = (oz + t * dz - q[2]) / q[3]
+    else:
+        return 0.0, 0.0, 1.0
+    if nx * dx + ny * dy + nz * dz > 0.0:
+        return -nx, -ny, -nz
+    return nx, ny, nz
+
+
+@njit(cache=True, fastmath=True)
+def _to_u8(c):
+    c = min(max(c, 0.0), 1.0)
+    return np.uint8(int(c * 255.0 + 0.5))
+
+
+@njit(cache=True, fastmath=True)
+def _shade_pixel(
+    kinds, params, colours, prims, n_prims, roads, cam_roads, n_roads, s, ground_colour, road_colour,
+    sky_horizon, sky_zenith, fog_colour, light_dir, scalars, ox, oy, oz, dx, dy, dz,
+):
+    """RGB in [0, 1] of one ray, tested against ``prims[:n_prims]`` and roads ``cam_roads[:n_roads]``."""
+    fog_start = scalars[s, 2]
+    fog_end = scalars[s, 3]
+    best_t = FAR
+    best_k = -1
+    best_face = 0
+    for m in range(n_prims):
+        k = prims[m]
+        t, face = _hit(kinds[k], params[k], ox, oy, oz, dx, dy, dz)
+        if t < best_t and t < fog_end:
+            best_t, best_k, best_face = t, k, face
+    ground = False
+    if oz > 0.0 and dz < -PARALLEL_EPS:
+        tg = -oz / dz
+        if tg < best_t:
+            best_t = tg
+            ground = True
+    if not ground and best_k < 0:
+        sky = min(max(dz, 0.0), 1.0)
+        return (sky_horizon[s, 0] + (sky_zenith[s, 0] - sky_horizon[s, 0]) * sky,
+                sky_horizon[s, 1] + (sky_zenith[s, 1] - sky_horizon[s, 1]) * sky,
+                sky_horizon[s, 2] + (sky_zenith[s, 2] - sky_horizon[s, 2]) * sky)
+    fog = min(max((best_t - fog_start) / (fog_end - fog_start), 0.0), 1.0)
+    if fog >= 1.0:
+        return float(fog_colour[s, 0]), float(fog_colour[s, 1]), float(fog_colour[s, 2])
+    if ground:
+        gx = ox + best_t * dx
+        gy = oy + best_t * dy
+        on_road = False
+        for m in range(n_roads):
+            r = cam_roads[m]
+            if roads[r, 0] <= gx <= roads[r, 2] and roads[r, 1] <= gy <= roads[r, 3]:
+                on_road = True
+                break
+        if on_road:
+            ar, ag, ab = road_colour[s, 0], road_colour[s, 1], road_colour[s, 2]
+        else:
+            tile = scalars[s, 0]
+            parity = (math.floor(gx / tile) + math.floor(gy / tile)) % 2.0
+            factor = 1.0 + scalars[s, 1] if parity == 0.0 else 1.0 - scalars[s, 1]
+            ar = ground_colour[s, 0] * factor
+            ag = ground_colour[s, 1] * factor
+            ab = ground_colour[s, 2] * factor
+        lam = light_dir[s, 2]
+    else:
+        nx, ny, nz = _normal(kinds[best_k], best_face, params[best_k], ox, oy, oz, dx, dy, dz, best_t)
+        ar, ag, ab = colours[best_k, 0], colours[best_k, 1], colours[best_k, 2]
+        lam = nx * light_dir[s, 0] + ny * light_dir[s, 1] + nz * light_dir[s, 2]
+    ambient = scalars[s, 4]
+    shade = ambient + (1.0 - ambient) * max(lam, 0.0)
+    r = ar * shade
+    g = ag * shade
+    b = ab * shade
+    return (r + (fog_colour[s, 0] - r) * fog, g + (fog_colour[s, 1] - g) * fog,
+            b + (fog_colour[s, 2] - b) * fog)
+
+
+@njit(cache=True, fastmath=True)
+def _sphere_in_frustum(a, b, c, radius, focal, px_left, px_right, py_top, py_bottom):
+    """Whether a sphere at camera coordinates (right a, up b, forward c) meets the pyramid of rays
+    through the pixel-plane rectangle [px_left, px_right] x [py_top, py_bottom] (v down)."""
+    if a * focal - px_left * c < -radius * math.sqrt(focal * focal + px_left * px_left):
+        return False
+    if px_right * c - a * focal < -radius * math.sqrt(focal * focal + px_right * px_right):
+        return False
+    if -b * focal - py_top * c < -radius * math.sqrt(focal * focal + py_top * py_top):
+        return False
+    return b * focal + py_bottom * c >= -radius * math.sqrt(focal * focal + py_bottom * py_bottom)
+
+
+@njit(parallel=True, fastmath=True, cache=True)
+def _render_kernel(
+    kinds, params, colours, offsets, roads, road_offsets, ground_colour, road_colour, sky_horizon,
+    sky_zenith, fog_colour, light_dir, scalars, scene_index, cams, focal, order, out,
+):
+    """Fill ``out`` (B, H, W, 3) uint8; ``order`` is a permutation of the B * tiles tasks."""
+    n_cams, height, width = out.shape[0], out.shape[1], out.shape[2]
+    max_prims = 0
+    max_roads = 0
+    for s in range(offsets.shape[0] - 1):
+        max_prims = max(max_prims, offsets[s + 1] - offsets[s])
+        max_roads = max(max_roads, road_offsets[s + 1] - road_offsets[s])
+    # Per camera: the primitives that can be seen at all (bounding sphere within fog_end and the
+    # frustum), with their bounding spheres in camera coordinates for the per-tile test.
+    cam_prims = np.empty((n_cams, max(max_prims, 1)), np.int32)
+    cam_sphere = np.empty((n_cams, max(max_prims, 1), 4))
+    cam_n = np.zeros(n_cams, np.int64)
+    cam_roads = np.empty((n_cams, max(max_roads, 1)), np.int32)
+    cam_nroads = np.zeros(n_cams, np.int64)
+    half_w = 0.5 * width
+    half_h = 0.5 * height
+    for cam in prange(n_cams):
+        s = scene_index[cam]
+        ox, oy, oz = cams[cam, 0], cams[cam, 1], cams[cam, 2]
+        fog_end = scalars[s, 3]
+        n = 0
+        for k in range(offsets[s], offsets[s + 1]):
+            cx, cy, cz, radius = _bounding_sphere(kinds[k], params[k])
+            vx, vy, vz = cx - ox, cy - oy, cz - oz
+            if math.sqrt(vx * vx + vy * vy + vz * vz) - radius > fog_end:
+                continue
+            a = vx * cams[cam, 6] + vy * cams[cam, 7] + vz * cams[cam, 8]
+            b = vx * cams[cam, 9] + vy * cams[cam, 10] + vz * cams[cam, 11]
+            c = vx * cams[cam, 3] + vy * cams[cam, 4] + vz * cams[cam, 5]
+            if _sphere_in_frustum(a, b, c, radius, focal, -half_w, half_w, -half_h, half_h):
+                cam_prims[cam, n] = k
+                cam_sphere[cam, n, 0] = a
+                cam_sphere[cam, n, 1] = b
+                cam_sphere[cam, n, 2] = c
+                cam_sphere[cam, n, 3] = radius
+                n += 1
+        cam_n[cam] = n
+        # a road entirely beyond fog_end (horizontally) only ever shows fully fogged ground
+        n = 0
+        for r in range(road_offsets[s], road_offsets[s + 1]):
+            ex = max(roads[r, 0] - ox, 0.0, ox - roads[r, 2])
+            ey = max(roads[r, 1] - oy, 0.0, oy - roads[r, 3])
+            if ex * ex + ey * ey <= fog_end * fog_end:
+                cam_roads[cam, n] = r
+                n += 1
+        cam_nroads[cam] = n
+
+    tiles_x = (width + TILE - 1) // TILE
+    tiles_y = (height + TILE - 1) // TILE
+    n_tiles = tiles_x * tiles_y
+    for task in prange(n_cams * n_tiles):
+        job = order[task]
+        cam = job // n_tiles
+        tile = job % n_tiles
+        i0 = (tile // tiles_x) * TILE
+        j0 = (tile % tiles_x) * TILE
+        i1 = min(i0 + TILE, height)
+        j1 = min(j0 + TILE, width)
+        s = scene_index[cam]
+        prims = np.empty(max(cam_n[cam], 1), np.int32)
+        n_prims = 0
+        for m in range(cam_n[cam]):
+            if _sphere_in_frustum(cam_sphere[cam, m, 0], cam_sphere[cam, m, 1], cam_sphere[cam, m, 2],
+                                  cam_sphere[cam, m, 3], focal, j0 - half_w, j1 - half_w, i0 - half_h,
+                                  i1 - half_h):
+                prims[n_prims] = cam_prims[cam, m]
+                n_prims += 1
+        ox, oy, oz = cams[cam, 0], cams[cam, 1], cams[cam, 2]
+        for i in range(i0, i1):
+            py = i + 0.5 - half_h
+            for j in range(j0, j1):
+                px = j + 0.5 - half_w
+                dx = focal * cams[cam, 3] + px * cams[cam, 6] - py * cams[cam, 9]
+                dy = focal * cams[cam, 4] + px * cams[cam, 7] - py * cams[cam, 10]
+                dz = focal * cams[cam, 5] + px * cams[cam, 8] - py * cams[cam, 11]
+                norm = math.sqrt(dx * dx + dy * dy + dz * dz)
+                dx /= norm
+                dy /= norm
+                dz /= norm
+                r, g, b = _shade_pixel(
+                    kinds, params, colours, prims, n_prims, roads, cam_roads[cam], cam_nroads[cam], s,
+                    ground_colour, road_colour, sky_horizon, sky_zenith, fog_colour, light_dir, scalars,
+                    ox, oy, oz, dx, dy, dz,
+                )
+                out[cam, i, j, 0] = _to_u8(r)
+                out[cam, i, j, 1] = _to_u8(g)
+                out[cam, i, j, 2] = _to_u8(b)
+
+
+def numba_threads() -> int:
+    """Threads the numba kernel runs on (numba's default: one per core)."""
+    return int(numba.get_num_threads())
