@@ -47,8 +47,8 @@ class EnvConfig:
     camera_pitch_deg: float = -15.0
     stop_translation_m: float = 0.03
     stop_yaw_deg: float = 1.0
-    progress_weight: float = 0.1
-    yaw_progress_weight: float = 0.1
+    progress_weight: float = 0.2
+    yaw_progress_weight: float = 0.3
     success_bonus: float = 1.0
     time_cost: float = 0.01
 
@@ -72,6 +72,14 @@ class EnvConfig:
     def num_frames(self) -> int:
         """T_ctx, frames in the observation: the first frame plus ``context_frames`` recent ones."""
         return 1 + self.context_frames
+
+    @classmethod
+    def from_kwargs(cls, **kwargs) -> EnvConfig:
+        """Build from keyword arguments, with an error listing the valid names for unknown ones."""
+        unknown = set(kwargs) - cls.field_names()
+        if unknown:
+            raise TypeError(f"unknown env arguments {sorted(unknown)}; valid: {sorted(cls.field_names())}")
+        return cls(**kwargs)
 
     def to_dict(self) -> dict:
         return asdict(self)

@@ -1,0 +1,278 @@
+"""The simulator core: N episode slots stepped together, with one render call per step.
+
+Both the single :class:`~sb3_worldvln.envs.aerial_vln.AerialVLNEnv` (N = 1) and the batched
+:class:`~sb3_worldvln.envs.vec_env.AerialVLNVecEnv` (N = n_envs) are thin API layers over this class,
+so they cannot drift apart: the same seeds and actions give the same observations, rewards and infos.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from gymnasium import spaces
+from sb3_worldvln.envs import metrics
+from sb3_worldvln.envs.config import SPLITS, EnvConfig
+from sb3_worldvln.envs.geometry import apply_waypoints, to_local, wrap_angle
+from sb3_worldvln.envs.instructions import InstructionGrammar
+from sb3_worldvln.envs.oracle import Oracle
+from sb3_worldvln.envs.render import Renderer
+from sb3_worldvln.envs.scene import SceneBatch
+from sb3_worldvln.envs.tasks import Episode, get_scene, make_episode
+from sb3_worldvln.envs.text import tokenize
+
+STATE_DIM = 6
+ACTION_DIM = 4
+# Train episode ids drawn when a reset names none.
+_TRAIN_ID_RANGE = 2**31 - 1
+
+
+def observation_space(config: EnvConfig) -> spaces.Dict:
+    """The Dict observation space every env of this project shares (see the env docstring)."""
+    return spaces.Dict({
+        "frames": spaces.Box(0, 255, (config.num_frames, config.height, config.width, 3), np.uint8),
+        "instruction": spaces.Box(0, config.vocab_size - 1, (config.instruction_len,), np.int64),
+        # Positions relative to the start stay far inside +-1e4 m; finite bounds keep checkers quiet.
+        "state": spaces.Box(-1e4, 1e4, (STATE_DIM,), np.float32),
+    })
+
+
+def action_space(config: EnvConfig) -> spaces.Box:
+    return spaces.Box(-1.0, 1.0, (config.segment_len, ACTION_DIM), np.float32)
+
+
+@dataclass
+class _Slot:
+    """Per-episode state of one slot."""
+
+    episode: Episode
+    oracle: Oracle
+    pose: np.ndarray  # (4,) world frame, yaw unwrapped
+    trajectory: list  # poses after every waypoint, world frame
+    instruction: np.ndarray  # (L,) int64
+    text: str
+    segment: int = 0
+    position_error: float = 0.0
+    yaw_error: float = 0.0
+
+
+class SimulatorCore:
+    """A batch of ``num_slots`` independent episodes.
+
+    :param config: the env configuration shared by all slots.
+    :param num_slots: N, how many episodes run side by side.
+    :param split: default split for resets that do not name one.
+    :param instructions: default instruction source: ``"fixed"``, ``"open"`` or a user file path.
+    """
+
+    def __init__(self, config: EnvConfig, num_slots: int, split: str = "train",
+                 instructions: str = "fixed") -> None:
+        if split not in SPLITS:
+            raise ValueError(f"split={split!r} is not valid; choose one of {SPLITS}")
+        self.config = config
+        self.num_slots = num_slots
+        self.default_split = split
+        self.default_instructions = instructions
+        self._grammars: dict[str, InstructionGrammar] = {}
+        self._grammar(instructions)  # fail early on a bad user file
+        self.renderer = Renderer(config.height, config.width, config.fov_deg, config.camera_pitch_deg)
+        self.step_scale = np.array([config.step_m] * 3 + [np.deg2rad(config.step_yaw_deg)])
+        self.slots: list[_Slot | None] = [None] * num_slots
+        self.frames = np.zeros((num_slots, config.num_frames, config.height, config.width, 3), np.uint8)
+        self._scene_batch: SceneBatch | None = None
+        self._slot_scene = np.zeros(num_slots, np.int64)
+        self._scene_seeds: list[int | None] = [None] * num_slots
+
+    # ------------------------------------------------------------------------------------ reset
+
+    def reset_slots(self, indices: list[int], rngs: list[np.random.Generator],
+                    options: list[dict | None]) -> list[dict]:
+        """Start new episodes in ``indices``; returns their reset infos.
+
+        ``options`` per slot may hold ``episode_id``, ``split`` and ``instructions``; without an
+        ``episode_id`` a train-split id is drawn from that slot's ``rng``.
+        """
+        for i, rng, opts in zip(indices, rngs, options, strict=True):
+            opts = dict(opts or {})
+            unknown = set(opts) - {"episode_id", "split", "instructions"}
+            if unknown:
+                raise ValueError(f"unknown reset options {sorted(unknown)}; valid: episode_id, split, "
+                                 f"instructions")
+            split = opts.get("split", self.default_split)
+            if "episode_id" in opts:
+                episode_id = opts["episode_id"]
+                if isinstance(episode_id, bool) or not isinstance(episode_id, (int, np.integer)):
+                    raise ValueError(f"episode_id must be an int, got {episode_id!r}")
+            elif split == "train":
+                episode_id = int(rng.integers(_TRAIN_ID_RANGE))
+            else:
+                raise ValueError(f"a reset on the {split!r} split needs options['episode_id']")
+            episode = make_episode(self.config.suite, split, int(episode_id))
+            grammar = self._grammar(opts.get("instructions", self.default_instructions))
+            text = self._instruction_text(grammar, episode)
+            self.slots[i] = _Slot(
+                episode=episode,
+                oracle=Oracle(episode.reference, self.config.segment_len, self.config.step_m,
+                              np.deg2rad(self.config.step_yaw_deg)),
+                pose=episode.start.copy(),
+                trajectory=[episode.start.copy()],
+                instruction=tokenize(text, self.config.instruction_len, self.config.vocab_size),
+                text=text,
+            )
+            self._update_errors(self.slots[i])
+            self._scene_seeds[i] = episode.scene_seed
+        self._scene_batch = None
+        first = self._render(indices, np.stack([self.slots[i].pose for i in indices])[:, None])
+        self.frames[indices] = first[:, :1]  # first frame plus padding copies of it
+        return [self._info(i, done=False) for i in indices]
+
+    def _grammar(self, source: str) -> InstructionGrammar:
+        if source not in self._grammars:
+            self._grammars[source] = InstructionGrammar(source)
+        return self._grammars[source]
+
+    @staticmethod
+    def _instruction_text(grammar: InstructionGrammar, episode: Episode) -> str:
+        rng = np.random.default_rng(episode.instruction_seed)
+        if episode.suite == "indoor":
+            return grammar.render_sequence(episode.steps, rng)
+        class_id, slots = episode.steps[0]
+        return grammar.render(class_id, slots, rng)
+
+    # ------------------------------------------------------------------------------------- step
+
+    def check_actions(self, actions: np.ndarray) -> np.ndarray:
+        """Validate a (N, K, A) action batch: clear errors for the wrong shape or non-finite values."""
+        expected = (self.num_slots, self.config.segment_len, ACTION_DIM)
+        actions = np.asarray(actions)
+        if actions.shape != expected:
+            if actions.size == int(np.prod(expected)) and actions.ndim == 2:
+                actions = actions.reshape(expected)  # SB3 may hand over flattened Box actions
+            else:
+                raise ValueError(f"actions have shape {actions.shape}; expected {expected} "
+                                 f"(n_envs, K waypoints, dx/dy/dz/dyaw)")
+        if not np.issubdtype(actions.dtype, np.number):
+            raise ValueError(f"actions must be numeric, got dtype {actions.dtype}")
+        bad = ~np.isfinite(actions)
+        if bad.any():
+            where = np.argwhere(bad)[0].tolist()
+            raise ValueError(f"actions contain NaN or inf (first at index {where}); nothing was executed")
+        return np.clip(actions.astype(np.float64), -1.0, 1.0)
+
+    def step(self, actions: np.ndarray):
+        """Execute one segment in every slot.
+
+        :param actions: (N, K, 4) normalised waypoints, already validated by :meth:`check_actions`.
+        :return: rewards (N,), terminated (N,), truncated (N,), infos (list of N dicts). The frame
+            history in :attr:`frames` is updated; finished slots are left for the caller to reset.
+        """
+        cfg = self.config
+        deltas = actions * self.step_scale
+        poses = np.empty((self.num_slots, cfg.segment_len, 4))
+        for i, slot in enumerate(self.slots):
+            poses[i] = self._clamp(slot, apply_waypoints(slot.pose, deltas[i]))
+        new_frames = self._render(range(self.num_slots), poses)
+        self._push_frames(new_frames)
+
+        rewards = np.zeros(self.num_slots, np.float32)
+        terminated = np.zeros(self.num_slots, bool)
+        truncated = np.zeros(self.num_slots, bool)
+        infos = []
+        stop_t = cfg.stop_translation_m
+        stop_r = np.deg2rad(cfg.stop_yaw_deg)
+        for i, slot in enumerate(self.slots):
+            executed = np.diff(np.concatenate([slot.pose[None], poses[i]]), axis=0)
+            stopped = bool(np.all(np.linalg.norm(executed[:, :3], axis=1) < stop_t)
+                           and np.all(np.abs(executed[:, 3]) < stop_r))
+            prev_pos, prev_yaw = slot.position_error, slot.yaw_error
+            slot.pose = poses[i, -1].copy()
+            slot.trajectory.extend(poses[i])
+            slot.segment += 1
+            self._update_errors(slot)
+            reward = (cfg.progress_weight * (prev_pos - slot.position_error)
+                      + cfg.yaw_progress_weight * (prev_yaw - slot.yaw_error) - cfg.time_cost)
+            terminated[i] = stopped
+            truncated[i] = not stopped and slot.segment >= cfg.max_segments
+            info = self._info(i, done=bool(terminated[i] or truncated[i]))
+            if terminated[i] or truncated[i]:
+                reward += cfg.success_bonus * float(info["success"])
+            rewards[i] = reward
+            infos.append(info)
+        return rewards, terminated, truncated, infos
+
+    def _clamp(self, slot: _Slot, poses: np.ndarray) -> np.ndarray:
+        """Keep the vehicle inside the flyable volume (above the ground, below a ceiling, in bounds)."""
+        scene = get_scene(self.config.suite, slot.episode.scene_seed)
+        b = scene.bounds
+        poses[:, 0] = np.clip(poses[:, 0], b[0], b[1])
+        poses[:, 1] = np.clip(poses[:, 1], b[2], b[3])
+        top = scene.ceiling - 0.1 if scene.ceiling is not None else 100.0
+        poses[:, 2] = np.clip(poses[:, 2], 0.1, top)
+        return poses
+
+    def _push_frames(self, new_frames: np.ndarray) -> None:
+        """Slide (N, K, H, W, 3) new frames into the history after the fixed first frame."""
+        recent = np.concatenate([self.frames[:, 1:], new_frames], axis=1)
+        self.frames[:, 1:] = recent[:, -self.config.context_frames:]
+
+    def _render(self, indices, poses: np.ndarray) -> np.ndarray:
+        """Render (n, k, 4) poses of slots ``indices`` -> (n, k, H, W, 3) uint8 in one call."""
+        indices = list(indices)
+        if self._scene_batch is None:
+            # Slots of one GRPO group share a scene: pack each distinct scene once.
+            seeds = sorted({s for s in self._scene_seeds if s is not None})
+            self._scene_batch = SceneBatch.pack([get_scene(self.config.suite, s) for s in seeds])
+            lookup = {s: j for j, s in enumerate(seeds)}
+            self._slot_scene = np.array([lookup.get(s, 0) for s in self._scene_seeds], np.int64)
+        n, k = poses.shape[:2]
+        scene_index = np.repeat(self._slot_scene[indices], k)
+        frames = self.renderer.render(self._scene_batch, scene_index, poses.reshape(n * k, 4))
+        return frames.reshape(n, k, *frames.shape[1:])
+
+    # ------------------------------------------------------------------------------ observations
+
+    def _update_errors(self, slot: _Slot) -> None:
+        goal = slot.episode.goal
+        slot.position_error = float(np.linalg.norm(slot.pose[:3] - goal[:3]))
+        slot.yaw_error = float(abs(wrap_angle(slot.pose[3] - goal[3])))
+
+    def observations(self, indices=None) -> dict[str, np.ndarray]:
+        indices = range(self.num_slots) if indices is None else indices
+        states = []
+        for i in indices:
+            slot = self.slots[i]
+            local = to_local(slot.pose, slot.episode.start)
+            states.append([local[0], local[1], local[2], np.sin(local[3]), np.cos(local[3]),
+                           slot.segment / self.config.max_segments])
+        idx = list(indices)
+        return {
+            "frames": self.frames[idx].copy(),
+            "instruction": np.stack([self.slots[i].instruction for i in idx]),
+            "state": np.asarray(states, np.float32),
+        }
+
+    def _info(self, i: int, done: bool) -> dict:
+        slot = self.slots[i]
+        episode = slot.episode
+        info = {
+            "episode_id": episode.episode_id,
+            "split": episode.split,
+            "category": episode.category,
+            "instruction_text": slot.text,
+            "expert_action": slot.oracle.segment(slot.pose),
+            "distance_to_goal": slot.position_error,
+            "yaw_error": slot.yaw_error,
+        }
+        if episode.suite == "uavflow":
+            info["class_id"] = episode.category
+        else:
+            info["difficulty"] = episode.category
+        if done:
+            trajectory = to_local(np.asarray(slot.trajectory), episode.start)
+            reference = to_local(episode.reference, episode.start)
+            m = metrics.episode_metrics(trajectory, reference, reference[-1], episode.suite)
+            info["metrics"] = m
+            info["success"] = info["is_success"] = bool(m["success"])
+            info["trajectory"] = trajectory.astype(np.float32)
+            info["reference"] = reference.astype(np.float32)
+        return info
