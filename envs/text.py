@@ -15,9 +15,11 @@ An instruction becomes a fixed-length vector of integer ids, ``(length,) int64``
 Sub-word choice: one hashed id per word, with compounds split at apostrophes and hyphens (``car's``
 -> ``car ' s``; ``counter-clockwise`` -> ``counter - clockwise``) and letters split from digits
 (``3.5m`` -> ``3 . 5 m``). Hashed prefix/suffix pieces on top of the word id would roughly double the
-id count per word, and the longest (Hard, three-step, Open-style) instructions already take about 40
-of the default 48 ids; pieces would truncate exactly the instructions that need every word. The
-magnitudes, the part of an instruction that must generalise to unseen values, are digit-level already.
+id count per word, and the longest (Hard, three-step, Open-style) instructions already take up to 36
+of the default 48 ids (measured over 2,000 draws); pieces would truncate exactly the instructions that
+need every word. The magnitudes, the part of an instruction that must generalise to unseen values, are
+digit-level already. Hash collisions are the price of no vocabulary: among the ~130 words of the
+built-in grammars, 3 pairs share an id at vocab_size 4096 and none at 16384.
 """
 
 from __future__ import annotations
