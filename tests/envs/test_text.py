@@ -85,9 +85,12 @@ def test_direction_words_do_not_collide_at_default_vocab():
 
 
 def test_deterministic_across_processes():
+    # Load the module by path: importing the package would pull in torch and SB3 (seconds per process).
     code = (
-        "from sb3_worldvln.envs.text import tokenize;"
-        f"print(','.join(map(str, tokenize({SENTENCE!r}, 48, 4096))))"
+        "import importlib.util as u;"
+        f"s = u.spec_from_file_location('text', {text.__file__!r}); t = u.module_from_spec(s);"
+        "s.loader.exec_module(t);"
+        f"print(','.join(map(str, t.tokenize({SENTENCE!r}, 48, 4096))))"
     )
     outputs = set()
     for seed in ("0", "123"):
