@@ -16,7 +16,7 @@ same seed gives bit-identical arrays):
 Every nameable object is a :class:`~sb3_worldvln.envs.scene.Landmark` whose colour, a key of
 :data:`~sb3_worldvln.envs.scene.COLOURS`, is that of its dominant part; within a scene each
 (colour, kind) pair occurs at most once, so "the red car" is unambiguous. Parts that carry no name
-(tyres-less car cabins, trunks, heads, poles, unnamed buildings) use neutral colours outside the
+(car cabins, trunks, heads, poles, headboards, unnamed buildings) use neutral colours outside the
 named palette.
 """
 
@@ -103,9 +103,15 @@ def _choose_colours(rng: np.random.Generator, kind: str, n: int) -> list[str]:
 def make_outdoor_scene(seed: int) -> Scene:
     """City blocks around an open area at the origin.
 
-    The open area (``|x|, |y| <= OPEN_AREA_HALF``) holds 10-16 landmarks (cars, trees, people,
-    sunshades, landing pads, at least one of each) and no buildings; 14-20 buildings, 4-7 of them
-    named landmarks, line the blocks beyond the ring road. 35-60 primitives in all.
+    The open area (``|x|, |y| <= OPEN_AREA_HALF``) holds 11-16 landmarks (cars, trees, people,
+    sunshades, landing pads, at least one of each) and no buildings; 12-16 buildings, 4-7 of them
+    named landmarks, line the blocks beyond the ring road. 30-60 primitives in all (mean about 43).
+
+    Typical sizes (metres): cars 3.8-4.8 x 1.7-2.0, 1.3-1.65 tall, in a lane (1.75 m off the centre
+    line) of a crossing road and aligned with it, or anywhere when no road crosses the open area;
+    trees 4.3-6.6 tall with crowns of radius 1.4-2.2 from about 1.3-2.5 m up; people 1.8-2.1 tall,
+    radius 0.3-0.38; sunshades 2.2-2.7 tall, canopy radius 1.3-2.0; landing pads flat discs of
+    radius 1.5-2.2; buildings 8-16 wide and deep, 6-25 tall.
 
     :param seed: any integer; the same seed gives the same scene, bit for bit.
     :return: the scene; ``bounds`` is ``+-OUTDOOR_BOUNDS_HALF`` in x and y.
@@ -226,6 +232,10 @@ def _object_counts(rng: np.random.Generator) -> dict[str, int]:
 def _add_open_area_objects(
     b: SceneBuilder, rng: np.random.Generator, road_along_x: bool, road_along_y: bool
 ) -> None:
+    """Cars, trees, people, sunshades and landing pads, each with a unique colour of its kind.
+
+    An object that finds no free site in 200 tries is left out (rare: the counts leave room).
+    """
     placed = _Footprints()
     w = CROSS_ROAD_HALF_WIDTH
     road_rects = []
@@ -374,6 +384,13 @@ def make_indoor_scene(seed: int) -> Scene:
     in one wall shows an adjoining room (furnished with unnamed pieces, outside ``bounds``). Landmarks:
     1-2 doors, one staircase, tables, a sofa, maybe a bed, cabinets, chairs (6-12 in all), all against
     the walls so the middle of the room (at least ``2 x 2`` m, usually much more) is free to fly in.
+    Walls are 0.2 m boxes just outside ``bounds``; the opening is 1.4-2.0 m wide and 2.2 m high.
+
+    Typical sizes (metres): doors 0.9-1.0 wide, 2.0-2.1 tall, 0.06 thick on a wall, with 1 m of
+    floor kept clear in front; stairs 6-9 steps of 0.3 x 0.9-1.1, rising to 1.0-1.7 along a wall;
+    beds 1.4-1.8 x 2.1, 0.5 high (1.0 headboard); sofas 1.8-2.4 x 0.9, 0.9 high; tables 1.2-1.8 x
+    0.7-0.9, 0.76 high, up to 0.6 off the wall; cabinets 0.8-1.6 x 0.4-0.6, 0.9-2.0 tall; chairs
+    0.46 square, 0.95 high.
 
     :param seed: any integer; the same seed gives the same scene, bit for bit.
     :return: the scene, ``indoor=True``, ``bounds`` the main room's interior, ``ceiling`` its height.
