@@ -1,0 +1,282 @@
+"""Validated configuration of the WorldVLN model, with ``tiny`` / ``small`` / ``base`` presets.
+
+Everything that sizes a module lives here: image size, frames per observation, K, A, vocabulary,
+instruction length, widths and depths. Nothing in :mod:`sb3_worldvln.model` hard-codes 64x64 or
+K = 8; the SB3 policy fills the space-derived fields (image size, K, A, ...) from the env's spaces.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, fields, replace
+
+ACTION_HEADS = ("categorical", "gaussian")
+QUANTIZER_CODEBOOKS = ("shared", "per_scale")
+
+
+@dataclass
+class WorldVLNConfig:
+    """Sizes of the tokenizer, text encoder, world model, action decoder and teacher.
+
+    Observation and action (the policy derives these from the env's spaces):
+
+    :param height, width: frame size, pixels; multiples of ``spatial_downsample``.
+    :param context_frames: recent frames after the first one, T_ctx = 1 + context_frames; a multiple
+        of ``temporal_downsample`` (the causal tokenizer encodes groups of that many frames).
+    :param segment_len: K, waypoints (and rendered frames) per decision segment; a multiple of
+        ``temporal_downsample``.
+    :param action_dim: A, values per waypoint (4 for UAV tasks, 2 for highway).
+    :param instruction_len: L, token ids per instruction.
+    :param vocab_size: hashed sub-word vocabulary size (id 0 is padding).
+    :param state_dim: length of the ``state`` observation vector (0: no state input).
+
+    Video tokenizer:
+
+    :param spatial_downsample: spatial compression (a power of two, 2 to 32).
+    :param temporal_downsample: frames per latent frame after the first frame (1 to 8).
+    :param tokenizer_channels: channels of the first encoder stage (doubled per stage, capped at 4x).
+    :param latent_dim: channels of the continuous latent and of the code vectors.
+    :param codebook_size: codes per codebook.
+    :param codebook: ``"shared"`` (one codebook for every scale) or ``"per_scale"``.
+    :param scales: side lengths of the residual quantisation grids, coarse to fine, the last equal to
+        the larger latent side; ``None`` = powers of two up to it (1, 2, 4, 8 for a 64x64 frame).
+    :param commitment_weight: beta of the commitment loss.
+
+    Text encoder:
+
+    :param text_width, text_layers, text_heads: width, transformer layers and heads.
+
+    World model:
+
+    :param wm_width, wm_layers, wm_heads: width, transformer layers and heads.
+    :param max_clips: clips per sequence the clip-position table holds (first frame included).
+    :param full_sequence: the paper's ablation: every target clip is predicted from the instruction,
+        state and first frame only (real observations after the first frame never enter the context).
+    :param temperature: token sampling temperature (> 0).
+    :param top_k: sample among the k most likely tokens (0 = all).
+
+    Action decoder and teacher:
+
+    :param decoder_width, decoder_layers, decoder_heads: width, factorised attention blocks, heads
+        (the teacher uses the same sizes so its blocks can initialise the decoder's).
+    :param decoder_patch: latent cells per side of one decoder token (the teacher's patch is
+        ``decoder_patch * spatial_downsample`` pixels, so both see the same token grid).
+    :param action_head: ``"categorical"`` (bins per action value, the default) or ``"gaussian"``.
+    :param n_bins: equal bins over [-1, 1] per action value (odd, so one bin is centred on 0).
+    :param hl_gauss_sigma: HL-Gauss soft target width, in bin widths.
+    :param value_hidden: hidden units of the value head.
+    :param dropout: dropout in every transformer.
+    """
+
+    height: int = 64
+    width: int = 64
+    context_frames: int = 8
+    segment_len: int = 8
+    action_dim: int = 4
+    instruction_len: int = 48
+    vocab_size: int = 4096
+    state_dim: int = 6
+
+    spatial_downsample: int = 8
+    temporal_downsample: int = 4
+    tokenizer_channels: int = 32
+    latent_dim: int = 32
+    codebook_size: int = 512
+    codebook: str = "shared"
+    scales: tuple[int, ...] | None = None
+    commitment_weight: float = 0.25
+
+    text_width: int = 128
+    text_layers: int = 2
+    text_heads: int = 4
+
+    wm_width: int = 192
+    wm_layers: int = 4
+    wm_heads: int = 4
+    max_clips: int = 8
+    full_sequence: bool = False
+    temperature: float = 1.0
+    top_k: int = 0
+
+    decoder_width: int = 128
+    decoder_layers: int = 2
+    decoder_heads: int = 4
+    decoder_patch: int = 2
+    action_head: str = "categorical"
+    n_bins: int = 21
+    hl_gauss_sigma: float = 0.75
+    value_hidden: int = 128
+    dropout: float = 0.0
+
+    def __post_init__(self) -> None:
+        _check_int("spatial_downsample", self.spatial_downsample, 2, 32)
+        if self.spatial_downsample & (self.spatial_downsample - 1):
+            raise ValueError(f"spatial_downsample={self.spatial_downsample} must be a power of two (2 to 32)")
+        _check_int("temporal_downsample", self.temporal_downsample, 1, 8)
+        for name in ("height", "width"):
+            value = getattr(self, name)
+            _check_int(name, value, self.spatial_downsample, 1024)
+            if value % self.spatial_downsample:
+                raise ValueError(
+                    f"{name}={value} must be a multiple of spatial_downsample={self.spatial_downsample}"
+                )
+        for name in ("context_frames", "segment_len"):
+            value = getattr(self, name)
+            _check_int(name, value, 1, 256)
+            if value % self.temporal_downsample:
+                raise ValueError(
+                    f"{name}={value} must be a multiple of temporal_downsample={self.temporal_downsample} "
+                    "(the causal tokenizer encodes whole groups of frames; pad the clip or change one)"
+                )
+        _check_int("action_dim", self.action_dim, 1, 64)
+        _check_int("instruction_len", self.instruction_len, 1, 4096)
+        _check_int("vocab_size", self.vocab_size, 2, 1 << 24)
+        _check_int("state_dim", self.state_dim, 0, 1024)
+        _check_int("tokenizer_channels", self.tokenizer_channels, 1, 1024)
+        _check_int("latent_dim", self.latent_dim, 1, 1024)
+        _check_int("codebook_size", self.codebook_size, 2, 1 << 20)
+        if self.codebook not in QUANTIZER_CODEBOOKS:
+            raise ValueError(f"codebook={self.codebook!r} is not valid; choose one of {QUANTIZER_CODEBOOKS}")
+        side = max(self.latent_height, self.latent_width)
+        if self.scales is None:
+            self.scales = _default_scales(side)
+        else:
+            self.scales = tuple(int(s) for s in self.scales)
+        if not self.scales or any(b <= a for a, b in zip(self.scales, self.scales[1:])) or self.scales[0] < 1:
+            raise ValueError(f"scales={self.scales} must be strictly increasing positive side lengths")
+        if self.scales[-1] != side:
+            raise ValueError(
+                f"scales={self.scales} must end at the larger latent side {side} "
+                f"(= max(height, width) / spatial_downsample); leave scales=None for powers of two"
+            )
+        if not self.commitment_weight >= 0:
+            raise ValueError(f"commitment_weight={self.commitment_weight} must be >= 0")
+        for prefix in ("text", "wm", "decoder"):
+            width, layers, heads = (getattr(self, f"{prefix}_{k}") for k in ("width", "layers", "heads"))
+            _check_int(f"{prefix}_width", width, 2, 16384)
+            _check_int(f"{prefix}_layers", layers, 1, 256)
+            _check_int(f"{prefix}_heads", heads, 1, 256)
+            if width % heads:
+                raise ValueError(f"{prefix}_width={width} must be a multiple of {prefix}_heads={heads}")
+        _check_int("max_clips", self.max_clips, 2, 4096)
+        if self.num_context_clips + 1 > self.max_clips:
+            raise ValueError(
+                f"max_clips={self.max_clips} is too small: the policy's window holds "
+                f"{self.num_context_clips + 1} clips (first frame, context clips, target)"
+            )
+        if not self.temperature > 0:
+            raise ValueError(f"temperature={self.temperature} must be > 0")
+        _check_int("top_k", self.top_k, 0, self.codebook_size)
+        _check_int("decoder_patch", self.decoder_patch, 1, min(self.latent_height, self.latent_width))
+        if self.latent_height % self.decoder_patch or self.latent_width % self.decoder_patch:
+            raise ValueError(
+                f"decoder_patch={self.decoder_patch} must divide the latent grid "
+                f"{self.latent_height}x{self.latent_width}"
+            )
+        if self.action_head not in ACTION_HEADS:
+            raise ValueError(f"action_head={self.action_head!r} is not valid; choose one of {ACTION_HEADS}")
+        _check_int("n_bins", self.n_bins, 3, 1025)
+        if self.n_bins % 2 == 0:
+            raise ValueError(f"n_bins={self.n_bins} must be odd so that one bin is centred on 0 (3 to 1025)")
+        if not 0 < self.hl_gauss_sigma <= 10:
+            raise ValueError(f"hl_gauss_sigma={self.hl_gauss_sigma} is out of range; valid: (0, 10] bins")
+        _check_int("value_hidden", self.value_hidden, 1, 16384)
+        if not 0 <= self.dropout < 1:
+            raise ValueError(f"dropout={self.dropout} is out of range; valid: [0, 1)")
+
+    @property
+    def num_frames(self) -> int:
+        """T_ctx, frames in an observation: the first frame plus ``context_frames`` recent ones."""
+        return 1 + self.context_frames
+
+    @property
+    def latent_height(self) -> int:
+        return self.height // self.spatial_downsample
+
+    @property
+    def latent_width(self) -> int:
+        return self.width // self.spatial_downsample
+
+    @property
+    def clip_latent_frames(self) -> int:
+        """Latent frames of one K-frame segment (K / temporal_downsample)."""
+        return self.segment_len // self.temporal_downsample
+
+    @property
+    def num_context_clips(self) -> int:
+        """Clips of recent context after the first frame in the policy's window (at least 1)."""
+        return max(1, self.context_frames // self.segment_len)
+
+    @property
+    def scale_grids(self) -> tuple[tuple[int, int], ...]:
+        """(rows, cols) of each quantisation scale; non-square latents shrink the shorter side."""
+        side = max(self.latent_height, self.latent_width)
+        return tuple(
+            (max(1, round(s * self.latent_height / side)), max(1, round(s * self.latent_width / side)))
+            for s in self.scales
+        )
+
+    @property
+    def decoder_grid(self) -> tuple[int, int]:
+        """(rows, cols) of the action decoder's and teacher's spatial token grid."""
+        return self.latent_height // self.decoder_patch, self.latent_width // self.decoder_patch
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def field_names(cls) -> list[str]:
+        return [f.name for f in fields(cls)]
+
+
+PRESETS: dict[str, dict] = {
+    # Fast tests on 2 CPU cores: every module one layer, width 32.
+    "tiny": dict(
+        tokenizer_channels=8, latent_dim=8, codebook_size=32, text_width=32, text_layers=1, text_heads=2,
+        wm_width=32, wm_layers=1, wm_heads=2, decoder_width=32, decoder_layers=1, decoder_heads=2,
+        value_hidden=32,
+    ),
+    # CPU default (dataclass defaults): one decision segment within ~50 ms at batch 1.
+    "small": {},
+    # GPU.
+    "base": dict(
+        tokenizer_channels=64, latent_dim=64, codebook_size=4096, text_width=256, text_layers=4,
+        text_heads=8, wm_width=512, wm_layers=12, wm_heads=8, decoder_width=256, decoder_layers=4,
+        decoder_heads=8, value_hidden=256,
+    ),
+}
+
+
+def make_config(preset: str = "small", **overrides) -> WorldVLNConfig:
+    """The ``preset`` configuration with ``overrides`` applied (and validated).
+
+    :raises ValueError: for an unknown preset or an override key that is not a config field.
+    """
+    if preset not in PRESETS:
+        raise ValueError(f"preset={preset!r} is not valid; choose one of {tuple(PRESETS)}")
+    valid = WorldVLNConfig.field_names()
+    unknown = sorted(set(overrides) - set(valid))
+    if unknown:
+        raise ValueError(f"unknown WorldVLNConfig keys {unknown}; valid keys: {valid}")
+    return WorldVLNConfig(**{**PRESETS[preset], **overrides})
+
+
+def config_with(config: WorldVLNConfig, **changes) -> WorldVLNConfig:
+    """A validated copy of ``config`` with ``changes`` (``scales`` is re-derived unless given)."""
+    if "scales" not in changes and any(k in changes for k in ("height", "width", "spatial_downsample")):
+        changes["scales"] = None
+    return replace(config, **changes)
+
+
+def _default_scales(side: int) -> tuple[int, ...]:
+    """Powers of two below ``side``, then ``side`` itself: 8 -> (1, 2, 4, 8), 6 -> (1, 2, 4, 6)."""
+    scales = [1]
+    while scales[-1] * 2 < side:
+        scales.append(scales[-1] * 2)
+    return tuple(scales) if scales[-1] == side else (*scales, side)
+
+
+def _check_int(name: str, value, low: int, high: int) -> None:
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise ValueError(f"{name}={value!r} must be an integer in {low} to {high}")
+    if not low <= value <= high:
+        raise ValueError(f"{name}={value!r} is out of range; valid: {low} to {high}")
