@@ -157,6 +157,8 @@ class WorldVLNConfig:
             _check_int(f"{prefix}_heads", heads, 1, 256)
             if width % heads:
                 raise ValueError(f"{prefix}_width={width} must be a multiple of {prefix}_heads={heads}")
+        if self.wm_width % 4:
+            raise ValueError(f"wm_width={self.wm_width} must be a multiple of 4 (2D sine-cosine positions)")
         _check_int("max_clips", self.max_clips, 2, 4096)
         if self.num_context_clips + 1 > self.max_clips:
             raise ValueError(
