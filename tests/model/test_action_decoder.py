@@ -1,0 +1,81 @@
+import pytest
+import torch
+
+from sb3_worldvln.model.action_decoder import (
+    ActionDecoder,
+    VideoActionTeacher,
+    alignment_loss,
+    bin_centers,
+    expected_action,
+    hl_gauss_targets,
+    value_to_bin,
+)
+from sb3_worldvln.model.config import make_config
+
+
+def test_bins_have_one_centred_on_zero_and_round_trip():
+    centers = bin_centers(21)
+    assert centers[10].item() == pytest.approx(0.0, abs=1e-7)
+    assert centers[0].item() == pytest.approx(-1 + 1 / 21)
+    assert value_to_bin(centers, 21).tolist() == list(range(21))
+    assert value_to_bin(torch.tensor([-1.0, 1.0, -5.0, 5.0, 0.04]), 21).tolist() == [0, 20, 0, 20, 10]
+
+
+def test_hl_gauss_targets():
+    t = hl_gauss_targets(torch.tensor([0.0, 0.5, 1.0]), 21, 0.75)
+    torch.testing.assert_close(t.sum(-1), torch.ones(3))
+    assert t[0].argmax().item() == 10
+    # Symmetric around the centre bin; at sigma 0.75 bins the centre bin holds erf(0.5/(0.75 sqrt 2)).
+    torch.testing.assert_close(t[0], t[0].flip(0))
+    assert t[0, 10].item() == pytest.approx(torch.erf(torch.tensor(0.5 / (0.75 * 2**0.5))).item(), rel=1e-4)
+    assert t[2].argmax().item() == 20
+    # Expected value of the soft target: the value itself inside, pulled in at the edge (the mass
+    # beyond 1 is cut off): by hand, bins 20/19/18 hold 0.408/0.088/0.004 of 0.5 -> 0.9345.
+    assert expected_action(t.log()).tolist() == pytest.approx([0.0, 0.5, 0.9345], abs=0.002)
+
+
+@pytest.mark.parametrize(
+    "kw", [dict(), dict(action_dim=2, action_head="gaussian"), dict(segment_len=4, context_frames=4)]
+)
+def test_shapes(kw):
+    config = make_config("tiny", height=32, width=32, **kw)
+    dec, teacher = ActionDecoder(config), VideoActionTeacher(config)
+    k, a, t = config.segment_len, config.action_dim, config.clip_latent_frames
+    context = torch.randn(3, 1, config.latent_dim, 4, 4)
+    clip = torch.randn(3, t, config.latent_dim, 4, 4)
+    tokens = dec.embed(context, clip)
+    rows, cols = config.decoder_grid
+    assert tokens.shape == (3, k + 1, rows * cols, config.decoder_width)
+    frames = torch.randint(0, 256, (3, k + 1, 32, 32, 3), dtype=torch.uint8)
+    assert teacher.embed(frames).shape == tokens.shape
+    expected = (3, k, a, config.n_bins) if config.action_head == "categorical" else (3, k, a)
+    assert dec(context, clip).shape == expected and teacher(frames).shape == expected
+    assert dec.deterministic_action(dec(context, clip)).shape == (3, k, a)
+
+
+def test_teacher_backbone_transfers_to_the_decoder():
+    config = make_config("tiny", height=32, width=32)
+    dec, teacher = ActionDecoder(config), VideoActionTeacher(config)
+    tokens = torch.randn(2, config.segment_len + 1, 4, config.decoder_width)
+    assert not torch.allclose(dec.head_output(dec.features(tokens)), teacher.head_output(teacher.features(tokens)))
+    dec.load_teacher_backbone(teacher)
+    torch.testing.assert_close(dec.head_output(dec.features(tokens)), teacher.head_output(teacher.features(tokens)))
+    assert alignment_loss(tokens, tokens).item() == 0.0
+
+
+def test_categorical_decoder_learns_opposite_signs():
+    """The calibration run's trap: +1 / -1 targets. Bins learn both; the expected value gets the sign."""
+    torch.manual_seed(0)
+    config = make_config("tiny", height=32, width=32, action_dim=1)
+    dec = ActionDecoder(config)
+    clip = torch.randn(2, config.clip_latent_frames, config.latent_dim, 4, 4)
+    context = torch.zeros(2, 1, config.latent_dim, 4, 4)
+    actions = torch.tensor([1.0, -1.0]).view(2, 1, 1).expand(2, config.segment_len, 1)
+    opt = torch.optim.Adam(dec.parameters(), lr=3e-3)
+    for _ in range(40):
+        loss = dec.action_loss(dec(context, clip), actions)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    pred = dec.deterministic_action(dec(context, clip))
+    assert (pred[0] > 0.7).all() and (pred[1] < -0.7).all(), pred.squeeze(-1)
