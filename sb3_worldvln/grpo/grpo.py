@@ -30,6 +30,8 @@ LOGPROB_REDUCTIONS = ("sum", "mean")
 # world model, which plain MLP users should not pay for (or need installed).
 LAZY_POLICIES = {"WorldVLNPolicy": "sb3_worldvln.policy.WorldVLNPolicy"}
 MAX_EPISODE_ID = 2**31 - 1
+# Per-step distance to the goal in metres: the simulator's key, then a generic one.
+DISTANCE_KEYS = ("distance_to_goal", "goal_distance")
 
 
 class GRPO(OnPolicyAlgorithm):
@@ -87,8 +89,8 @@ class GRPO(OnPolicyAlgorithm):
     :param ref_weight: lambda_ref (paper 0.1).
     :param success_bonus: outcome bonus added to every segment's task reward of a successful member.
     :param split: split whose episodes the groups run (passed as ``options["split"]``).
-    :param n_train_episodes: episode ids are drawn uniformly from ``[0, n_train_episodes)``; None means
-        any id in ``[0, 2**31 - 1)`` (procedural suites accept every id).
+    :param n_episodes: episode ids are drawn uniformly from ``[0, n_episodes)`` of ``split``; None means
+        any id in ``[0, 2**31 - 1)`` (the procedural train splits accept every id).
     :param reset_options: extra options merged into every group reset (e.g. ``{"instructions":
         "open"}``).
     :param exact_reset: force (True / False) or detect (None) whether the env supports exact resets.
@@ -132,7 +134,7 @@ class GRPO(OnPolicyAlgorithm):
         ref_weight: float = 0.1,
         success_bonus: float = 0.0,
         split: str = "train",
-        n_train_episodes: int | None = None,
+        n_episodes: int | None = None,
         reset_options: dict[str, Any] | None = None,
         exact_reset: bool | None = None,
         freeze_blocks: int = 0,
@@ -185,8 +187,8 @@ class GRPO(OnPolicyAlgorithm):
             raise ValueError(
                 f"logprob_reduction={logprob_reduction!r} is not valid; choose one of {LOGPROB_REDUCTIONS}"
             )
-        if n_train_episodes is not None:
-            _check_int("n_train_episodes", n_train_episodes, 1)
+        if n_episodes is not None:
+            _check_int("n_episodes", n_episodes, 1)
         self.n_rounds = n_rounds
         self.group_size = group_size
         self.batch_size = batch_size
@@ -203,7 +205,7 @@ class GRPO(OnPolicyAlgorithm):
             success_bonus=success_bonus,
         )
         self.split = split
-        self.n_train_episodes = n_train_episodes
+        self.n_episodes = n_episodes
         self.reset_options = dict(reset_options or {})
         self.exact_reset = exact_reset
         self.freeze_blocks = freeze_blocks
@@ -328,7 +330,9 @@ class GRPO(OnPolicyAlgorithm):
         obs, last_infos = self._reset_groups(env)
         active = np.ones(env.num_envs, dtype=bool)
         dones = np.zeros(env.num_envs, dtype=bool)
+        steps = 0
         for step in range(min(n_rollout_steps, buffer.n_steps)):
+            steps += 1
             with th.no_grad():
                 obs_tensor = obs_as_tensor(obs, self.device)  # type: ignore[arg-type]
                 actions, log_prob, extras = self._sample(obs_tensor)
@@ -355,6 +359,7 @@ class GRPO(OnPolicyAlgorithm):
             obs, last_infos = new_obs, infos
             if not active.any():
                 break
+        outcomes["masked"].append(1.0 - buffer.valid[round_index].sum() / (steps * env.num_envs))
         outcomes["truncated"].extend([1.0] * int(active.sum()))
         outcomes["truncated"].extend([0.0] * int((~active).sum()))
         self._last_obs = obs  # type: ignore[assignment]
@@ -364,7 +369,7 @@ class GRPO(OnPolicyAlgorithm):
     def _reset_groups(self, env: VecEnv) -> tuple[Any, list[dict[str, Any]]]:
         """Reset every sub-env, the members of each group to one episode; returns the observations
         and a copy of the reset infos."""
-        high = self.n_train_episodes or MAX_EPISODE_ID
+        high = self.n_episodes or MAX_EPISODE_ID
         group_ids = self._rng.integers(0, high, size=env.num_envs // self.group_size)
         episode_ids = np.repeat(group_ids, self.group_size)
         if self._exact:
@@ -434,7 +439,7 @@ class GRPO(OnPolicyAlgorithm):
         self.logger.record("rollout/segments_per_episode", float(valid.sum(axis=1).mean()))
         self.logger.record("rollout/exact_reset", float(self._exact))
         for key, values in outcomes.items():
-            name = "truncated_fraction" if key == "truncated" else f"group_{key}_rate"
+            name = f"{key}_fraction" if key in ("truncated", "masked") else f"group_{key}_rate"
             if key.startswith("success/"):
                 name = f"success_rate/{key.split('/', 1)[1]}"
             self.logger.record(f"rollout/{name}", float(np.mean(values)))
@@ -530,12 +535,12 @@ def _expert_segments(
 
 
 def _goal_distances(infos: list[dict[str, Any]], dones: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(N,) distance to the goal after the step (metres) and (N,) whether the env reported it:
-    ``info["goal_distance"]``, or at an episode end ``info["metrics"]["position_error"]``."""
+    """(N,) distance to the goal after the step (metres) and (N,) whether the env reported it: one of
+    ``DISTANCE_KEYS``, or at an episode end ``info["metrics"]["position_error"]``."""
     distance = np.zeros(len(infos), dtype=np.float32)
     present = np.zeros(len(infos), dtype=bool)
     for n, info in enumerate(infos):
-        value = info.get("goal_distance")
+        value = next((info[key] for key in DISTANCE_KEYS if info.get(key) is not None), None)
         if value is None and dones[n]:
             value = (info.get("metrics") or {}).get("position_error")
         if value is not None:

@@ -11,12 +11,13 @@ One decision segment j of group member i earns
   ``expert_action`` in the info that came with the observation the policy acted on (the reset info
   for the first segment, the previous step's info afterwards), never the info returned by the step
   that executed it (that one is the expert for the next state).
-* ``r_task = 1 / (1 + distance to the goal in metres)``. Dense when the env reports
-  ``info["goal_distance"]`` after every step: segment j gets the distance at its own end. Otherwise
-  the member's final distance (``info["metrics"]["position_error"]`` at episode end) is given to every
-  one of its segments (an outcome reward). Where neither is reported the env's own reward is the task
-  reward. The optional success bonus is an outcome term: ``success_bonus`` is added to the task
-  reward of every segment of a member whose episode succeeded.
+* ``r_task = 1 / (1 + distance to the goal in metres)``. Dense when the env reports the distance
+  (``info["distance_to_goal"]`` or ``info["goal_distance"]``) after every step: segment j gets the
+  distance at its own end. Otherwise the member's final distance (``info["metrics"]["position_error"]``
+  at episode end) is given to every one of its segments (an outcome reward). Where neither is
+  reported the env's own reward is the task reward. The optional success bonus is an outcome term:
+  ``success_bonus`` is added to the task reward of every segment of a member whose episode
+  succeeded.
 * ``r_ref = log pi_ref(a_seg | h) / (K * A)``, the segment log-probability under the frozen
   reference policy per action value (CE-style: a negative cross-entropy per value). Divided so that
   its scale does not grow with the segment size: the sum over 32 values of a Gaussian spreads over
@@ -98,7 +99,7 @@ def segment_rewards(
     :param expert: (J, N, K, A) expert segment for the state each segment started from.
     :param has_expert: (J, N) bool, the env provided that expert segment.
     :param goal_distance: (J, N) distance to the goal after the segment, metres.
-    :param has_distance: (J, N) bool, the env reported ``goal_distance`` for that step.
+    :param has_distance: (J, N) bool, the env reported the distance after that step.
     :param env_reward: (J, N) the env's own reward of the step.
     :param ref_log_prob: (J, N) log pi_ref of the segment per action value, nats.
     :param success: (N,) bool, the member's episode succeeded.

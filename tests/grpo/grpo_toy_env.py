@@ -23,7 +23,7 @@ class GoalReachEnv(gym.Env):
       truncation after ``max_segments``.
     * Reward: metres of progress towards the goal, + 1 on success.
     * Info: ``expert_action`` (K, 2) for the state of the returned observation (reset info too),
-      ``goal_distance`` (metres) every step, ``episode_id``, ``split``; at the end ``success``,
+      ``distance_to_goal`` (metres) every step, ``episode_id``, ``split``; at the end ``success``,
       ``metrics`` {position_error}, ``class_id`` ("east" / "west", side of the goal).
     * Exact reset: ``reset(options={"episode_id": i, "split": s})`` reproduces the episode exactly
       (``exact=True``, the env then declares ``supports_exact_reset``); with ``exact=False`` options
@@ -110,7 +110,7 @@ class GoalReachEnv(gym.Env):
     def _info(self) -> dict[str, Any]:
         return {
             "expert_action": self.expert_action(),
-            "goal_distance": self.distance,
+            "distance_to_goal": self.distance,
             "episode_id": self.episode_id,
             "split": self.split,
         }
