@@ -130,6 +130,7 @@ class MAVLinkLink:
         self.target_system = config.target_system
         self.target_component = 1
         self.guard: Callable[[np.ndarray], np.ndarray | None] | None = None
+        self.goal_locked = False
         # setpoint streaming (NED + yaw); only the I/O thread reads these after start
         self._streaming = False
         self._goal: np.ndarray | None = None
@@ -211,12 +212,12 @@ class MAVLinkLink:
 
     def set_goal(self, goal_ned: np.ndarray) -> None:
         """Move the streamed setpoint toward ``goal_ned`` (4,) = north, east, down, yaw_ned at the ramp
-        speed. Ignored (returns without effect) while not streaming."""
+        speed. Ignored while not streaming or while ``goal_locked`` (the safety supervisor holds)."""
         goal = np.asarray(goal_ned, dtype=np.float64).copy()
         if goal.shape != (4,) or not np.isfinite(goal).all():
             raise ValueError(f"goal must be 4 finite numbers (north, east, down, yaw), got {goal_ned!r}")
         with self._lock:
-            if self._streaming:
+            if self._streaming and not self.goal_locked:
                 self._goal = goal
 
     @property
