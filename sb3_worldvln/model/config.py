@@ -205,8 +205,9 @@ class WorldVLNConfig:
 
     @property
     def num_context_clips(self) -> int:
-        """Clips of recent context after the first frame in the policy's window (at least 1)."""
-        return max(1, self.context_frames // self.segment_len)
+        """Clips of recent context after the first frame in the policy's window (the oldest may be
+        partial): ceil(context_frames / segment_len)."""
+        return -(-self.context_frames // self.segment_len)
 
     @property
     def scale_grids(self) -> tuple[tuple[int, int], ...]:

@@ -1,0 +1,148 @@
+"""SB3 features extractor for WorldVLN observations: tokenizer, text encoder and world-model context."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from gymnasium import spaces
+from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
+
+from sb3_worldvln.model.config import WorldVLNConfig, make_config
+from sb3_worldvln.model.text import TextEncoder
+from sb3_worldvln.model.tokenizer import VideoTokenizer
+from sb3_worldvln.model.world_model import WorldModel, WorldModelCache
+
+_EXPECTED = (
+    "a Dict observation space with 'frames' Box(0, 255, (T, H, W, 3), uint8) (first frame then recent "
+    "frames), 'instruction' Box(0, vocab_size - 1, (L,)) token ids and optionally 'state' Box((S,))"
+)
+
+
+def config_for_spaces(
+    observation_space: spaces.Space, action_space: spaces.Space | None = None, preset: str = "small", **overrides
+) -> WorldVLNConfig:
+    """The ``preset`` config sized by the env's spaces (frame size, T_ctx, L, vocabulary, state, K, A).
+
+    :raises ValueError: if a space is not what WorldVLN handles, or an override contradicts a space.
+    """
+    derived = spaces_fields(observation_space, action_space)
+    for key, value in derived.items():
+        if key in overrides and overrides[key] != value:
+            raise ValueError(f"{key}={overrides[key]!r} contradicts the env's spaces, which give {key}={value!r}")
+    return make_config(preset, **{**overrides, **derived})
+
+
+def spaces_fields(observation_space: spaces.Space, action_space: spaces.Space | None = None) -> dict:
+    """Config fields implied by the spaces; raises ValueError naming what is expected."""
+    if not isinstance(observation_space, spaces.Dict):
+        raise ValueError(f"WorldVLN expects {_EXPECTED}; got {observation_space}")
+    missing = {"frames", "instruction"} - set(observation_space.spaces)
+    if missing:
+        raise ValueError(f"WorldVLN expects {_EXPECTED}; keys {sorted(missing)} are missing from {observation_space}")
+    frames, instruction = observation_space["frames"], observation_space["instruction"]
+    if not (isinstance(frames, spaces.Box) and len(frames.shape) == 4 and frames.shape[-1] == 3
+            and frames.dtype == np.uint8):
+        raise ValueError(f"WorldVLN expects {_EXPECTED}; 'frames' is {frames}")
+    if not (isinstance(instruction, spaces.Box) and len(instruction.shape) == 1):
+        raise ValueError(f"WorldVLN expects {_EXPECTED}; 'instruction' is {instruction}")
+    fields = dict(
+        context_frames=frames.shape[0] - 1,
+        height=frames.shape[1],
+        width=frames.shape[2],
+        instruction_len=instruction.shape[0],
+        vocab_size=int(np.max(instruction.high)) + 1,
+        state_dim=0,
+    )
+    if "state" in observation_space.spaces:
+        state = observation_space["state"]
+        if not (isinstance(state, spaces.Box) and len(state.shape) == 1):
+            raise ValueError(f"WorldVLN expects {_EXPECTED}; 'state' is {state}")
+        fields["state_dim"] = state.shape[0]
+    extra = set(observation_space.spaces) - {"frames", "instruction", "state"}
+    if extra:
+        raise ValueError(f"WorldVLN expects {_EXPECTED}; it cannot use keys {sorted(extra)}")
+    if action_space is not None:
+        if not (isinstance(action_space, spaces.Box) and len(action_space.shape) == 2):
+            raise ValueError(f"WorldVLN expects a Box(-1, 1, (K, A)) action space; got {action_space}")
+        if not (np.all(action_space.low == -1) and np.all(action_space.high == 1)):
+            raise ValueError(f"WorldVLN expects actions normalised to [-1, 1]; got {action_space}")
+        fields["segment_len"], fields["action_dim"] = (int(n) for n in action_space.shape)
+    return fields
+
+
+@dataclass
+class ObservationContext:
+    """What the policy needs from one batch of observations.
+
+    :param cache: world-model KV cache of the instruction, state and observed clips.
+    :param features: (B, wm_width) pooled context features (the extractor's ``forward`` output).
+    :param last_latent: (B, 1, C, h, w) latest observed latent frame (the action decoder's reference).
+    """
+
+    cache: WorldModelCache
+    features: torch.Tensor
+    last_latent: torch.Tensor
+
+
+class WorldVLNExtractor(BaseFeaturesExtractor):
+    """Encodes a WorldVLN Dict observation; ``forward`` gives the world model's pooled context features.
+
+    * ``frames`` (B, T, H, W, 3) in [0, 255] (SB3 hands them over as float; this module does the / 255
+      and the channel order itself, they are not an SB3 image space) are tokenized by the frozen
+      causal tokenizer: the first frame is clip 0, the recent frames form the context clips (the
+      oldest may be partial when T - 1 is not a multiple of K).
+    * ``instruction`` ids arrive as float from SB3 buffers and are rounded to integers.
+    * ``state`` (B, S) is one world-model prefix token.
+
+    :param observation_space: the env's Dict space (see :func:`spaces_fields`).
+    :param config: a sized :class:`WorldVLNConfig`; by default ``preset`` with ``config_overrides``,
+        sized by the space.
+    :param freeze_tokenizer: keep the tokenizer's weights fixed (the paper freezes its VAE).
+    """
+
+    def __init__(
+        self,
+        observation_space: spaces.Dict,
+        config: WorldVLNConfig | None = None,
+        freeze_tokenizer: bool = True,
+        preset: str = "small",
+        **config_overrides,
+    ) -> None:
+        derived = spaces_fields(observation_space)
+        if config is None:
+            config = config_for_spaces(observation_space, None, preset, **config_overrides)
+        elif config_overrides:
+            raise ValueError("pass either config or config overrides, not both")
+        for key, value in derived.items():
+            if getattr(config, key) != value:
+                raise ValueError(f"config.{key}={getattr(config, key)!r} does not match the observation space: {value}")
+        super().__init__(observation_space, features_dim=config.wm_width)
+        self.config = config
+        self.tokenizer = VideoTokenizer(config)
+        self.text_encoder = TextEncoder(config)
+        self.world_model = WorldModel(config)
+        if freeze_tokenizer:
+            self.tokenizer.requires_grad_(False)
+
+    def clip_latents(self, frames: torch.Tensor) -> list[torch.Tensor]:
+        """Observed clips (first frame, then context clips oldest first), each (B, t, C, h, w)."""
+        latent = self.tokenizer.embed(self.tokenizer.encode(frames))
+        per_clip = self.config.clip_latent_frames
+        history = latent[:, 1:]
+        starts = list(range(history.shape[1], 0, -per_clip))[::-1]
+        clips = [history[:, max(0, s - per_clip) : s] for s in starts]
+        return [latent[:, :1], *clips]
+
+    def context(self, obs: dict[str, torch.Tensor]) -> ObservationContext:
+        """Encode a (preprocessed) observation batch into the world model's cached context."""
+        text, text_mask = self.text_encoder(obs["instruction"])
+        state = obs["state"] if self.config.state_dim else None
+        latents = self.clip_latents(obs["frames"])
+        cache = self.world_model.context(text, text_mask, state, latents)
+        return ObservationContext(cache, cache.features, latents[-1][:, -1:])
+
+    def forward(self, observations: dict[str, torch.Tensor]) -> torch.Tensor:
+        """(B, wm_width) pooled world-model context features."""
+        return self.context(observations).features

@@ -1,0 +1,297 @@
+"""``WorldVLNPolicy``: the world-action model as an SB3 actor-critic policy (PPO, GRPO).
+
+One decision segment: the extractor encodes the observation into the world model's cached context;
+the world model predicts the next clip's latent scale by scale; the action decoder turns it into the
+distribution of the (K, A) action; a value head reads the pooled context.
+
+Two likelihoods (``latent_sampling``):
+
+* ``False`` (default, what PPO uses): the next-clip latent is the world model's expected code vectors
+  (deterministic, differentiable), and a segment's log-probability is the action distribution's
+  alone.
+* ``True`` (latent-then-action hierarchical policy): the latent tokens are sampled (temperature /
+  top-k from the config) and the segment log-probability is log p(tokens) + log p(action | tokens).
+  Re-evaluating it needs the sampled tokens: :meth:`WorldVLNPolicy.sample_segment` returns them and
+  :meth:`WorldVLNPolicy.evaluate_segment` takes them back. PPO's buffer does not keep them, so
+  :meth:`evaluate_actions` refuses this mode.
+
+Log-probabilities are sums over all K x A action values (and over all latent tokens).
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+from gymnasium import spaces
+from stable_baselines3.common.distributions import DiagGaussianDistribution, Distribution
+from stable_baselines3.common.policies import ActorCriticPolicy
+from stable_baselines3.common.preprocessing import preprocess_obs
+from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
+from torch import nn
+
+from sb3_worldvln.distributions import BinnedCategoricalDistribution
+from sb3_worldvln.features import ObservationContext, WorldVLNExtractor, config_for_spaces
+from sb3_worldvln.model.action_decoder import ActionDecoder
+from sb3_worldvln.model.world_model import ClipPrediction
+
+
+@dataclass
+class SegmentSample:
+    """One sampled decision segment per observation in the batch.
+
+    :param actions: (B, K, A) in [-1, 1].
+    :param values: (B, 1) value estimates.
+    :param log_prob: (B,) segment log-probability (latent tokens + action when latent sampling).
+    :param action_log_prob: (B,) log p(action | latent).
+    :param latent_log_prob: (B,) log p(latent tokens), zeros without latent sampling.
+    :param latent_tokens: (B, N_tokens) int64 flat token ids of the predicted clip (all scales; see
+        :meth:`WorldVLNPolicy.unflatten_tokens`); store them to re-evaluate the segment later.
+    :param latent: (B, T_lat, C, h, w) the predicted latent the actions were decoded from.
+    """
+
+    actions: torch.Tensor
+    values: torch.Tensor
+    log_prob: torch.Tensor
+    action_log_prob: torch.Tensor
+    latent_log_prob: torch.Tensor
+    latent_tokens: torch.Tensor
+    latent: torch.Tensor
+
+
+@dataclass
+class SegmentEvaluation:
+    """Re-evaluation of stored segments under the current parameters (all (B,) except ``values``)."""
+
+    values: torch.Tensor
+    log_prob: torch.Tensor
+    action_log_prob: torch.Tensor
+    latent_log_prob: torch.Tensor
+    entropy: torch.Tensor
+
+
+class WorldVLNPolicy(ActorCriticPolicy):
+    """WorldVLN world-action policy for Dict observations and Box(-1, 1, (K, A)) actions.
+
+    Use with ``policy_kwargs={"preset": "tiny", **config_overrides}``; the frame size, T_ctx, K, A,
+    instruction length, vocabulary and state size come from the env's spaces.
+
+    :param observation_space: Dict with ``frames``, ``instruction`` and optionally ``state``.
+    :param action_space: Box(-1, 1, (K, A)).
+    :param lr_schedule: learning-rate schedule (SB3).
+    :param preset: ``"tiny"``, ``"small"`` (CPU default) or ``"base"``.
+    :param latent_sampling: sample latent tokens and include their log-probability (see module doc).
+    :param deterministic_mode: binned head, ``deterministic=True``: ``"expected"`` bin centre (default)
+        or ``"argmax"`` bin centre.
+    :param freeze_tokenizer: keep the video tokenizer fixed (it is trained in stage 1, then frozen).
+    :param log_std_init: initial log standard deviation of the Gaussian head (``action_head="gaussian"``).
+    :param optimizer_class, optimizer_kwargs: as in SB3 (only trainable parameters are optimised).
+    :param use_sde: passed by SB3 algorithms; must be False (gSDE is not supported).
+    :param config_overrides: any :class:`~sb3_worldvln.model.config.WorldVLNConfig` field.
+    """
+
+    def __init__(
+        self,
+        observation_space: spaces.Dict,
+        action_space: spaces.Box,
+        lr_schedule: Schedule,
+        preset: str = "small",
+        latent_sampling: bool = False,
+        deterministic_mode: str = "expected",
+        freeze_tokenizer: bool = True,
+        log_std_init: float = -1.0,
+        optimizer_class: type[torch.optim.Optimizer] = torch.optim.Adam,
+        optimizer_kwargs: dict[str, Any] | None = None,
+        use_sde: bool = False,
+        **config_overrides: Any,
+    ) -> None:
+        if use_sde:
+            raise ValueError("WorldVLNPolicy does not support gSDE (use_sde=True)")
+        self.config = config_for_spaces(observation_space, action_space, preset, **config_overrides)
+        self.preset = preset
+        self.config_overrides = config_overrides
+        self.latent_sampling = latent_sampling
+        self.deterministic_mode = deterministic_mode
+        self.freeze_tokenizer = freeze_tokenizer
+        super().__init__(
+            observation_space,
+            action_space,
+            lr_schedule,
+            net_arch=[],
+            ortho_init=False,  # orthogonal init is tuned for MLPs, not the transformers here
+            log_std_init=log_std_init,
+            features_extractor_class=WorldVLNExtractor,
+            features_extractor_kwargs=dict(config=self.config, freeze_tokenizer=freeze_tokenizer),
+            share_features_extractor=True,
+            normalize_images=False,  # the extractor does its own / 255
+            optimizer_class=optimizer_class,
+            optimizer_kwargs=optimizer_kwargs,
+        )
+
+    def _build(self, lr_schedule: Schedule) -> None:
+        config = self.config
+        n_values = config.segment_len * config.action_dim
+        self.action_decoder = ActionDecoder(config)
+        self.action_dist = self._new_action_dist()
+        if config.action_head == "gaussian":
+            self.log_std = nn.Parameter(torch.full((n_values,), float(self.log_std_init)))
+        self.value_net = nn.Sequential(
+            nn.Linear(config.wm_width, config.value_hidden), nn.GELU(), nn.Linear(config.value_hidden, 1)
+        )
+        trainable = [p for p in self.parameters() if p.requires_grad]
+        self.optimizer = self.optimizer_class(trainable, lr=lr_schedule(1), **self.optimizer_kwargs)
+
+    def _new_action_dist(self) -> Distribution:
+        n_values = self.config.segment_len * self.config.action_dim
+        if self.config.action_head == "categorical":
+            return BinnedCategoricalDistribution(n_values, self.config.n_bins, self.deterministic_mode)
+        return DiagGaussianDistribution(n_values)
+
+    def _get_constructor_parameters(self) -> dict[str, Any]:
+        return dict(
+            observation_space=self.observation_space,
+            action_space=self.action_space,
+            lr_schedule=self._dummy_schedule,
+            preset=self.preset,
+            latent_sampling=self.latent_sampling,
+            deterministic_mode=self.deterministic_mode,
+            freeze_tokenizer=self.freeze_tokenizer,
+            log_std_init=self.log_std_init,
+            optimizer_class=self.optimizer_class,
+            optimizer_kwargs=self.optimizer_kwargs,
+            **self.config_overrides,
+        )
+
+    # --------------------------------------------------------------------------------------- pieces
+    @property
+    def extractor(self) -> WorldVLNExtractor:
+        return self.features_extractor  # type: ignore[return-value]
+
+    def encode_observation(self, obs: PyTorchObs) -> ObservationContext:
+        """World-model context of a batch of observations (as SB3 passes them: float tensors)."""
+        obs = preprocess_obs(obs, self.observation_space, normalize_images=False)
+        return self.extractor.context(obs)  # type: ignore[arg-type]
+
+    def _latent_mode(self, deterministic: bool) -> str:
+        if not self.latent_sampling:
+            return "expected"
+        return "argmax" if deterministic else "sample"
+
+    def _action_distribution(self, ctx: ObservationContext, pred: ClipPrediction) -> Distribution:
+        output = self.action_decoder(ctx.last_latent, pred.latent)
+        if isinstance(self.action_dist, BinnedCategoricalDistribution):
+            return self.action_dist.proba_distribution(output)
+        return self.action_dist.proba_distribution(output.flatten(1), self.log_std)
+
+    def flatten_tokens(self, tokens: list[torch.Tensor]) -> torch.Tensor:
+        """Per-scale tokens (B, T_lat, rows, cols) -> (B, N_tokens) int64, coarse scales first."""
+        return torch.cat([ids.flatten(1) for ids in tokens], 1)
+
+    def unflatten_tokens(self, flat: torch.Tensor) -> list[torch.Tensor]:
+        """Inverse of :meth:`flatten_tokens` (float ids from a buffer are rounded)."""
+        flat = flat.round().long() if flat.is_floating_point() else flat.long()
+        t = self.config.clip_latent_frames
+        sizes = [t * rows * cols for rows, cols in self.config.scale_grids]
+        if flat.shape[-1] != sum(sizes):
+            raise ValueError(f"latent_tokens must be (B, {sum(sizes)}), got {tuple(flat.shape)}")
+        parts = torch.split(flat, sizes, dim=1)
+        return [p.reshape(-1, t, rows, cols) for p, (rows, cols) in zip(parts, self.config.scale_grids)]
+
+    # ------------------------------------------------------------------------------------ sampling
+    def sample_segment(self, obs: PyTorchObs, deterministic: bool = False) -> SegmentSample:
+        """Predict the next latent, decode and choose a (K, A) action, with every log-probability."""
+        ctx = self.encode_observation(obs)
+        pred = self.world_model.predict_clip(ctx.cache, self.quantizer, self._latent_mode(deterministic))
+        dist = self._action_distribution(ctx, pred)
+        flat_actions = dist.get_actions(deterministic=deterministic)
+        action_log_prob = dist.log_prob(flat_actions)
+        latent_log_prob = pred.log_prob if self.latent_sampling else torch.zeros_like(action_log_prob)
+        return SegmentSample(
+            actions=flat_actions.reshape(-1, *self.action_space.shape),
+            values=self.value_net(ctx.features),
+            log_prob=action_log_prob + latent_log_prob,
+            action_log_prob=action_log_prob,
+            latent_log_prob=latent_log_prob,
+            latent_tokens=self.flatten_tokens(pred.tokens),
+            latent=pred.latent,
+        )
+
+    def evaluate_segment(
+        self, obs: PyTorchObs, actions: torch.Tensor, latent_tokens: torch.Tensor | None = None
+    ) -> SegmentEvaluation:
+        """Log-probability of stored segments under the current parameters.
+
+        :param actions: (B, K, A) or (B, K * A) actions taken.
+        :param latent_tokens: (B, N_tokens) from :attr:`SegmentSample.latent_tokens`; required with
+            latent sampling (the action is then evaluated given these tokens), ignored without.
+        """
+        ctx = self.encode_observation(obs)
+        if self.latent_sampling:
+            if latent_tokens is None:
+                raise ValueError("latent_sampling=True: pass the sampled latent_tokens to re-evaluate a segment")
+            tokens = self.unflatten_tokens(latent_tokens)
+            pred = self.world_model.predict_clip(ctx.cache, self.quantizer, "sample", tokens=tokens)
+        else:
+            pred = self.world_model.predict_clip(ctx.cache, self.quantizer, "expected")
+        dist = self._action_distribution(ctx, pred)
+        action_log_prob = dist.log_prob(actions.reshape(actions.shape[0], -1))
+        latent_log_prob = pred.log_prob if self.latent_sampling else torch.zeros_like(action_log_prob)
+        entropy = dist.entropy()
+        return SegmentEvaluation(
+            values=self.value_net(ctx.features),
+            log_prob=action_log_prob + latent_log_prob,
+            action_log_prob=action_log_prob,
+            latent_log_prob=latent_log_prob,
+            entropy=entropy,
+        )
+
+    def make_reference(self) -> WorldVLNPolicy:
+        """A frozen copy (eval mode, no gradients, no optimizer) to serve as GRPO's reference policy."""
+        # The optimizer is not needed, and the distribution holds the last batch's autograd graph.
+        optimizer, self.optimizer = self.optimizer, None
+        dist, self.action_dist = self.action_dist, self._new_action_dist()
+        try:
+            reference = copy.deepcopy(self)
+        finally:
+            self.optimizer, self.action_dist = optimizer, dist
+        reference.set_training_mode(False)
+        reference.requires_grad_(False)
+        return reference
+
+    @property
+    def world_model(self):
+        return self.extractor.world_model
+
+    @property
+    def quantizer(self):
+        return self.extractor.tokenizer.quantizer
+
+    # ---------------------------------------------------------------------------- SB3 entry points
+    def forward(self, obs: PyTorchObs, deterministic: bool = False) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        sample = self.sample_segment(obs, deterministic)
+        return sample.actions, sample.values, sample.log_prob
+
+    def evaluate_actions(
+        self, obs: PyTorchObs, actions: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        if self.latent_sampling:
+            raise ValueError(
+                "evaluate_actions cannot re-evaluate a sampled latent (the buffer holds no latent tokens); "
+                "use latent_sampling=False with PPO, or evaluate_segment(obs, actions, latent_tokens)"
+            )
+        ev = self.evaluate_segment(obs, actions)
+        return ev.values, ev.log_prob, ev.entropy
+
+    def get_distribution(self, obs: PyTorchObs) -> Distribution:
+        """The action distribution given the deterministic latent (expected, or argmax tokens)."""
+        ctx = self.encode_observation(obs)
+        pred = self.world_model.predict_clip(ctx.cache, self.quantizer, self._latent_mode(True))
+        return self._action_distribution(ctx, pred)
+
+    def predict_values(self, obs: PyTorchObs) -> torch.Tensor:
+        return self.value_net(self.encode_observation(obs).features)
+
+    def _predict(self, observation: PyTorchObs, deterministic: bool = False) -> torch.Tensor:
+        return self.sample_segment(observation, deterministic).actions
