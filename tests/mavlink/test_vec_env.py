@@ -1,0 +1,207 @@
+"""MAVLinkVecEnv closed loop: policy -> env -> UDP -> simulated vehicle -> simulated camera -> policy."""
+
+import json
+import time
+
+import cv2
+import numpy as np
+import pytest
+from sb3_worldvln.envs.mavlink.camera import CameraError, OpenCVCamera, SimulatedCamera
+from sb3_worldvln.envs.mavlink.safety import Geofence, SafetyConfig
+from sb3_worldvln.envs.mavlink.vec_env import MAVLinkEnvConfig, MAVLinkVecEnv, OperatorRequired, VehicleParked
+
+
+class PoseColourRenderer:
+    """Stands in for the ray caster: the frame's colour encodes the pose it was rendered at."""
+
+    def __init__(self, size=32):
+        self.size = size
+
+    def render_scene(self, scene, poses):
+        frame = np.zeros((len(poses), self.size, self.size, 3), np.uint8)
+        frame[..., 0] = np.clip(poses[:, 0, None, None] * 20 + 100, 0, 255)
+        return frame
+
+
+def _env(sim, tmp_path, *, renderer=None, scene=None, go_ahead=True, **kw):
+    safety = kw.pop("safety", SafetyConfig(allow_arming=True, max_speed_m_s=3.0, max_accel_m_s2=6.0,
+                                           max_yaw_rate_deg_s=180.0))
+    cfg = MAVLinkEnvConfig(connect=[f"udpout://127.0.0.1:{sim.port}"], height=32, width=32,
+                           segment_len=kw.pop("segment_len", 4), context_frames=kw.pop("context_frames", 3),
+                           max_segments=kw.pop("max_segments", 4), log_dir=str(tmp_path / "logs"), safety=safety,
+                           instruction="fly forward 2 meters", **kw)
+    renderer = renderer or PoseColourRenderer()
+    cams = [lambda pose_fn: SimulatedCamera(pose_fn, 32, 32, scene=scene or object(), renderer=renderer)]
+    return MAVLinkVecEnv(cfg, cams, go_ahead=(lambda i, m: True) if go_ahead is True else go_ahead)
+
+
+def _forward(n=1, k=4, yaw=0.0):
+    a = np.zeros((n, k, 4), np.float32)
+    a[..., 0] = 1.0
+    a[..., 3] = yaw
+    return a
+
+
+def test_closed_loop_episode_and_flight_log(make_sim, tmp_path):
+    sim = make_sim()
+    env = _env(sim, tmp_path)
+    try:
+        obs = env.reset()
+        assert obs["frames"].shape == (1, 4, 32, 32, 3) and obs["frames"].dtype == np.uint8
+        assert obs["instruction"].dtype == np.int64 and obs["instruction"][0, :4].all()
+        np.testing.assert_allclose(obs["state"][0], [0, 0, 0, 0, 1, 0], atol=0.15)
+        # scripted policy: forward (4 x 0.5 m) until 1.5 m from the start, then the stop segment
+        infos, dones = [], [False]
+        for _ in range(4):
+            action = _forward() if obs["state"][0, 0] < 1.5 else np.zeros((1, 4, 4), np.float32)
+            obs, rewards, dones, infos = env.step(action)
+            if dones[0]:
+                break
+        assert dones[0] and infos[0]["end_reason"] == "stop"
+        traj = infos[0]["trajectory"]
+        # the sim starts facing north (NED yaw 0 = world yaw pi/2): forward is world +y
+        np.testing.assert_allclose(traj[0][3], np.pi / 2, atol=0.05)
+        assert 1.5 < traj[-1][1] - traj[0][1] < 2.5 and abs(traj[-1][0] - traj[0][0]) < 0.2
+        assert infos[0]["terminal_observation"]["frames"][-1, 0, 0, 0] > obs["frames"][0, 0, 0, 0, 0] - 1
+    finally:
+        env.close()
+    lines = [json.loads(x) for x in (tmp_path / "logs/vehicle0/episode00000/events.jsonl").read_text().splitlines()]
+    kinds = {x["kind"] for x in lines}
+    assert {"episode_start", "action", "target", "telemetry", "episode_end"} <= kinds
+    assert len(list((tmp_path / "logs/vehicle0/episode00000/frames").glob("*.png"))) >= 5
+    assert sim.stats.fence_breaches == 0
+
+
+def test_heading_and_targets_follow_body_frame(make_sim, tmp_path):
+    sim = make_sim()
+    env = _env(sim, tmp_path)
+    try:
+        env.reset()
+        start = env.vehicles[0].goal_enu.copy()
+        # 4 waypoints of (0, +1 left, 0, 0): left of the start heading
+        a = np.zeros((1, 4, 4), np.float32)
+        a[..., 1] = 1.0
+        env.step(a)
+        goal = env.vehicles[0].goal_enu
+        left = np.array([-np.sin(start[3]), np.cos(start[3])])
+        np.testing.assert_allclose(goal[:2] - start[:2], 2.0 * left, atol=1e-6)
+    finally:
+        env.close()
+
+
+def test_reset_never_flies_without_go_ahead_or_arming_opt_in(make_sim, tmp_path):
+    sim = make_sim()
+    env = _env(sim, tmp_path, go_ahead=None)
+    with pytest.raises(OperatorRequired, match="go_ahead"):
+        env.reset()
+    env.close()
+    env = _env(sim, tmp_path, go_ahead=lambda i, m: False)
+    with pytest.raises(VehicleParked, match="refused"):
+        env.reset()
+    env.close()
+    env = _env(sim, tmp_path, safety=SafetyConfig())  # allow_arming defaults to False
+    with pytest.raises(OperatorRequired, match="allow_arming"):
+        env.reset()
+    env.close()
+    assert not sim.snapshot()["armed"] and sim.stats.setpoints == 0
+
+
+def test_adversarial_actions_closed_loop(make_sim, tmp_path):
+    sim = make_sim()
+    fence = Geofence(radius_m=3.0, min_altitude_m=1.0, max_altitude_m=4.0, margin_m=0.5)
+    env = _env(sim, tmp_path, max_segments=50, takeoff_altitude_m=2.0,
+               safety=SafetyConfig(allow_arming=True, max_speed_m_s=4.0, max_accel_m_s2=6.0,
+                                   max_yaw_rate_deg_s=180.0, geofence=fence))
+    rng = np.random.default_rng(1)
+    try:
+        env.reset()
+        with pytest.raises(ValueError, match="shape"):
+            env.step(np.zeros((1, 3, 4), np.float32))
+        bad = [np.full((1, 4, 4), np.nan, np.float32), np.full((1, 4, 4), np.inf, np.float32),
+               np.full((1, 4, 4), 1e9, np.float32), np.full((1, 4, 4), -1e9, np.float32)]
+        for i in range(6):
+            a = bad[i] if i < len(bad) else np.tile([1.0, rng.uniform(-1, 1), rng.choice([-1, 1]), 0.3],
+                                                    (1, 4, 1)).astype(np.float32)
+            _, _, dones, infos = env.step(a)
+            assert "parked" not in infos[0]
+    finally:
+        env.close()
+    st = sim.stats
+    assert st.fence_breaches == 0
+    assert st.max_horizontal_distance_m <= 3.0 and st.max_altitude_m <= 4.0
+
+
+def test_packet_loss_20_percent_mission_completes(make_sim, tmp_path):
+    sim = make_sim(packet_loss=0.2, seed=3)
+    env = _env(sim, tmp_path)
+    try:
+        env.reset()
+        start = env.vehicles[0].goal_enu.copy()
+        _, _, dones, infos = env.step(_forward())
+        _, _, dones, infos = env.step(np.zeros((1, 4, 4), np.float32))
+        assert dones[0] and infos[0]["end_reason"] == "stop"
+        end = infos[0]["trajectory"][-1]
+        assert abs(np.linalg.norm(end[:2] - start[:2]) - 2.0) < 0.4
+    finally:
+        env.close()
+
+
+def test_pilot_takeover_ends_episode_and_parks(make_sim, tmp_path):
+    sim = make_sim()
+    env = _env(sim, tmp_path)
+    try:
+        env.reset()
+        sim.pilot_set_mode("POSCTL")
+        time.sleep(0.3)
+        _, _, dones, infos = env.step(_forward())
+        assert dones[0] and infos[0]["end_reason"] == "mode_override" and "parked" in infos[0]
+        n = sim.stats.setpoints
+        with pytest.raises(VehicleParked, match="taken over"):
+            env.step(_forward())
+        time.sleep(0.2)
+        assert sim.stats.setpoints == n and sim.snapshot()["mode"] == "POSCTL"
+    finally:
+        env.close()
+    assert sim.snapshot()["mode"] == "POSCTL"  # close() did not touch a taken-over vehicle
+
+
+@pytest.mark.slow  # numba compiles the ray caster for this size: ~20 s on 2 cores
+def test_real_renderer_scene(make_sim, tmp_path):
+    render = pytest.importorskip("sb3_worldvln.envs.render")
+    procgen = pytest.importorskip("sb3_worldvln.envs.procgen")
+    sim = make_sim()
+    renderer = render.Renderer(height=32, width=32)
+    scene = procgen.make_outdoor_scene(0)
+    cam = SimulatedCamera(lambda: np.array([0.0, 0.0, 2.0, 0.0]), 32, 32, scene=scene, renderer=renderer)
+    frame, _ = cam.read()
+    assert frame.shape == (32, 32, 3) and frame.std() > 1.0
+    env = _env(sim, tmp_path, renderer=renderer, scene=scene)
+    try:
+        obs = env.reset()
+        assert obs["frames"].std() > 1.0
+    finally:
+        env.close()
+
+
+def test_opencv_camera_file_and_errors(tmp_path):
+    path = str(tmp_path / "clip.avi")
+    writer = cv2.VideoWriter(path, cv2.VideoWriter_fourcc(*"MJPG"), 30, (80, 60))
+    for _ in range(10):
+        writer.write(np.full((60, 80, 3), (0, 0, 200), np.uint8))  # BGR: pure red
+    writer.release()
+    cam = OpenCVCamera(path, 32, 48, max_age_s=0.3).start()
+    try:
+        frame, stamp = cam.read()
+        assert frame.shape == (32, 48, 3) and frame.dtype == np.uint8
+        assert frame[..., 0].mean() > frame[..., 2].mean()  # RGB order
+        time.sleep(0.8)  # the 10-frame file ends: frames go stale
+        with pytest.raises(CameraError, match="old"):
+            cam.read()
+    finally:
+        cam.close()
+    t0 = time.monotonic()
+    with pytest.raises(CameraError, match="cannot open"):
+        OpenCVCamera(str(tmp_path / "missing.avi"), 32, 32).start()
+    with pytest.raises(CameraError, match="cannot open"):
+        OpenCVCamera(99, 32, 32).start()
+    assert time.monotonic() - t0 < 5.0
