@@ -51,6 +51,7 @@ class _Slot:
     trajectory: list  # poses after every waypoint, world frame
     instruction: np.ndarray  # (L,) int64
     text: str
+    expert_path: np.ndarray  # (M, 4) the oracle's own waypoints, world frame: the metrics' reference
     segment: int = 0
     position_error: float = 0.0
     yaw_error: float = 0.0
@@ -110,10 +111,12 @@ class SimulatorCore:
             episode = make_episode(self.config.suite, split, int(episode_id))
             grammar = self._grammar(opts.get("instructions", self.default_instructions))
             text = self._instruction_text(grammar, episode)
+            oracle = Oracle(episode.reference, self.config.segment_len, self.config.step_m,
+                            np.deg2rad(self.config.step_yaw_deg))
             self.slots[i] = _Slot(
                 episode=episode,
-                oracle=Oracle(episode.reference, self.config.segment_len, self.config.step_m,
-                              np.deg2rad(self.config.step_yaw_deg)),
+                oracle=oracle,
+                expert_path=oracle.rollout(episode.start, self.config.max_segments),
                 pose=episode.start.copy(),
                 trajectory=[episode.start.copy()],
                 instruction=tokenize(text, self.config.instruction_len, self.config.vocab_size),
@@ -269,8 +272,9 @@ class SimulatorCore:
             info["difficulty"] = episode.category
         if done:
             trajectory = to_local(np.asarray(slot.trajectory), episode.start)
-            reference = to_local(episode.reference, episode.start)
-            m = metrics.episode_metrics(trajectory, reference, reference[-1], episode.suite)
+            reference = to_local(slot.expert_path, episode.start)
+            goal = to_local(episode.goal, episode.start)
+            m = metrics.episode_metrics(trajectory, reference, goal, episode.suite)
             info["metrics"] = m
             info["success"] = info["is_success"] = bool(m["success"])
             info["trajectory"] = trajectory.astype(np.float32)

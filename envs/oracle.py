@@ -20,6 +20,9 @@ _EPS_RAD = 1e-7
 _YAW_WEIGHT_M_PER_RAD = 1.0
 # When off the path, aim this many reference points (about 0.5 m) past the nearest one.
 _OFF_PATH_LOOKAHEAD = 10
+# Points reachable in one waypoint lie within ~0.9 m / 15 degrees, i.e. fewer than 20 reference points
+# (5 cm / 1 degree apart) ahead; searching a window instead of the whole path keeps the oracle cheap.
+_REACH_WINDOW = 64
 # Closer than this to the final pose counts as arrived.
 _ARRIVED_M = 1e-4
 _ARRIVED_RAD = 1e-4
@@ -55,7 +58,7 @@ class Oracle:
             to_goal = body_delta(current, goal[None])[0]
             if np.all(np.abs(to_goal[:3]) < _ARRIVED_M) and abs(to_goal[3]) < _ARRIVED_RAD:
                 break
-            ahead = body_delta(current, self.reference[progress:])
+            ahead = body_delta(current, self.reference[progress : progress + _REACH_WINDOW])
             reachable = np.all(np.abs(ahead) <= self.limits + np.array([_EPS_M] * 3 + [_EPS_RAD]), axis=1)
             if reachable.any():
                 step = int(np.flatnonzero(reachable)[-1])
@@ -69,6 +72,22 @@ class Oracle:
                 progress = nearest
             current = apply_waypoints(current, deltas[k : k + 1])[0]
         return np.clip(deltas / self.limits, -1.0, 1.0).astype(np.float32)
+
+    def rollout(self, start: np.ndarray, max_segments: int) -> np.ndarray:
+        """The expert's own trajectory from ``start``: (1 + K * n, 4) poses after every waypoint, up to
+        and including its stop segment. This, not the dense reference, is the ground-truth path the
+        nDTW metrics compare against: both then have one pose per waypoint, as in the benchmarks."""
+        pose = np.asarray(start, dtype=np.float64)
+        poses = [pose[None]]
+        for _ in range(max_segments):
+            actions = self.segment(pose)
+            executed = apply_waypoints(pose, actions * self.limits)
+            poses.append(executed)
+            pose = executed[-1]
+            if not actions.any():
+                break
+        self.progress = 0
+        return np.concatenate(poses)
 
     def _nearest(self, pose: np.ndarray, start: int) -> int:
         rest = self.reference[start:]

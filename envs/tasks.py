@@ -93,6 +93,14 @@ def num_episodes(suite: str, split: str) -> int | None:
     return sum(_split_counts(suite, split).values())
 
 
+def episode_category(suite: str, split: str, episode_id: int) -> str:
+    """Class (UAV-Flow) or difficulty (indoor) of an episode of a fixed split, without building it."""
+    _check(suite, split)
+    if split == "train":
+        raise ValueError("train categories are drawn per episode; build it with make_episode")
+    return _fixed_assignment(suite, split)[int(episode_id)]
+
+
 def make_episode(suite: str, split: str, episode_id: int) -> Episode:
     """Build episode ``episode_id`` of ``split``; the same arguments always give the same episode."""
     _check(suite, split)

@@ -2,25 +2,29 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import cv2
 import numpy as np
 from sb3_worldvln.envs.scene import PRIM_BOX, PRIM_DISC, Scene
 from sb3_worldvln.envs.tasks import get_scene
 
 _MAP_PX = 256
-_REF_RGB = (60, 160, 60)
-_AGENT_RGB = (230, 40, 40)
+REFERENCE_RGB = (60, 160, 60)
+AGENT_RGB = (230, 40, 40)
+OTHER_RGB = (40, 90, 230)
 _GOAL_RGB = (250, 200, 0)
 
 
-def draw_topdown(scene: Scene, trajectory: np.ndarray, reference: np.ndarray, size: int = _MAP_PX,
-                 margin_m: float = 6.0) -> np.ndarray:
-    """Top-down map (size, size, 3) uint8 RGB of ``scene`` around the paths (world-frame (N, 4) poses).
+def draw_topdown(scene: Scene, goal: np.ndarray, paths: Sequence[tuple[np.ndarray, tuple[int, int, int]]],
+                 size: int = _MAP_PX, margin_m: float = 6.0) -> np.ndarray:
+    """Top-down map (size, size, 3) uint8 RGB of ``scene`` with ``paths`` and the ``goal`` (4,) pose.
 
-    The view spans the agent's and the reference path with ``margin_m`` metres around them; +x points
-    right and +y up in the picture.
+    :param paths: (poses (N, 4) world frame, RGB colour) pairs, drawn in order; the last one also gets
+        a heading arrow at its end (the agent).
+    The view spans every path with ``margin_m`` metres around; +x points right and +y up.
     """
-    pts = np.concatenate([trajectory[:, :2], reference[:, :2]])
+    pts = np.concatenate([p[:, :2] for p, _ in paths] + [np.asarray(goal)[None, :2]])
     lo = pts.min(axis=0) - margin_m
     hi = pts.max(axis=0) + margin_m
     span = float(max(hi - lo))
@@ -40,7 +44,10 @@ def draw_topdown(scene: Scene, trajectory: np.ndarray, reference: np.ndarray, si
         cv2.rectangle(img, tuple(int(v) for v in a), tuple(int(v) for v in b),
                       tuple(int(c) for c in np.asarray(scene.road_colour) * 255), -1)
     order = np.argsort(_top_height(scene))  # draw tall things last
+    bottom = _bottom_height(scene)
     for i in order:
+        if scene.ceiling is not None and bottom[i] >= scene.ceiling - 0.05:
+            continue  # the ceiling would hide the room
         kind, p = scene.prim_kind[i], scene.prim_params[i]
         colour = tuple(int(c) for c in scene.prim_colour[i] * 255)
         if kind == PRIM_BOX:
@@ -50,14 +57,14 @@ def draw_topdown(scene: Scene, trajectory: np.ndarray, reference: np.ndarray, si
             radius = p[4] if kind == 1 else p[3]
             c = px(p[:2])[0]
             cv2.circle(img, (int(c[0]), int(c[1])), max(1, int(radius * scale)), colour, -1)
-    cv2.polylines(img, [px(reference[:, :2])], False, _REF_RGB, 1, cv2.LINE_AA)
-    cv2.polylines(img, [px(trajectory[:, :2])], False, _AGENT_RGB, 2, cv2.LINE_AA)
-    goal = px(reference[-1, :2])[0]
-    cv2.drawMarker(img, (int(goal[0]), int(goal[1])), _GOAL_RGB, cv2.MARKER_STAR, 14, 2)
-    here = trajectory[-1]
+    for poses, colour in paths:
+        cv2.polylines(img, [px(poses[:, :2])], False, colour, 2, cv2.LINE_AA)
+    goal_px = px(np.asarray(goal)[:2])[0]
+    cv2.drawMarker(img, (int(goal_px[0]), int(goal_px[1])), _GOAL_RGB, cv2.MARKER_STAR, 14, 2)
+    here, colour = paths[-1][0][-1], paths[-1][1]
     tip = px(here[:2] + 1.5 * np.array([np.cos(here[3]), np.sin(here[3])]))[0]
     start = px(here[:2])[0]
-    cv2.arrowedLine(img, (int(start[0]), int(start[1])), (int(tip[0]), int(tip[1])), _AGENT_RGB, 2,
+    cv2.arrowedLine(img, (int(start[0]), int(start[1])), (int(tip[0]), int(tip[1])), colour, 2,
                     tipLength=0.4)
     return img
 
@@ -67,8 +74,14 @@ def render_overview(core, slot: int, size: int = _MAP_PX) -> np.ndarray:
     s = core.slots[slot]
     frame = cv2.resize(core.frames[slot, -1], (size, size), interpolation=cv2.INTER_NEAREST)
     scene = get_scene(core.config.suite, s.episode.scene_seed)
-    topdown = draw_topdown(scene, np.asarray(s.trajectory), s.episode.reference, size)
+    paths = [(s.episode.reference, REFERENCE_RGB), (np.asarray(s.trajectory), AGENT_RGB)]
+    topdown = draw_topdown(scene, s.episode.goal, paths, size)
     return np.concatenate([frame, topdown], axis=1)
+
+
+def _bottom_height(scene: Scene) -> np.ndarray:
+    p, k = scene.prim_params, scene.prim_kind
+    return np.where(k == PRIM_BOX, p[:, 2] - p[:, 5], np.where(k == 1, p[:, 2], p[:, 2] - p[:, 3]))
 
 
 def _top_height(scene: Scene) -> np.ndarray:

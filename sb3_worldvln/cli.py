@@ -12,6 +12,7 @@ import sys
 
 # command name -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
+    "demo": ("sb3_worldvln.demo", "the main job: end-to-end demo on the embedded simulator"),
     "bench": ("sb3_worldvln.bench", "benchmarks: render, env, policy throughput"),
 }
 

@@ -3,10 +3,10 @@
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 import time
 from collections.abc import Callable, Sequence
+
+from sb3_worldvln.io import atomic_write_text
 
 
 def best_rate(fn: Callable[[], int], min_time_s: float = 0.5, repeats: int = 3) -> float:
@@ -41,12 +41,7 @@ def write_json(path: str | None, records: Sequence[dict]) -> None:
     """Write ``records`` atomically (a crash never leaves a half-written file)."""
     if not path:
         return
-    directory = os.path.dirname(os.path.abspath(path))
-    os.makedirs(directory, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=directory, suffix=".tmp")
-    with os.fdopen(fd, "w") as f:
-        json.dump(list(records), f, indent=2)
-    os.replace(tmp, path)
+    atomic_write_text(path, json.dumps(list(records), indent=2))
     print(f"wrote {path}")
 
 

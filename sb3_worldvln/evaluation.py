@@ -1,0 +1,223 @@
+"""Benchmark protocol: run a policy over a fixed split and report paper-style tables.
+
+UAV-Flow suite: SR (<= 3 m and <= 10 degrees), SR@1m, NE and nDTW per class, laid out like the
+paper's Table 1. IndoorUAV suite: SR (< 0.5 m and < 45 degrees) and NDTW per difficulty.
+
+A policy here is anything with ``act(obs, infos) -> actions``: ``obs`` the batched Dict observation,
+``infos`` the sub-envs' latest infos, actions ``(n, K, A)``. :class:`OraclePolicy`,
+:class:`HoverPolicy` and :class:`RandomPolicy` are the built-in baselines; :class:`SB3Policy` wraps
+any trained Stable-Baselines3 model.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+from tqdm.auto import tqdm
+
+from sb3_worldvln.envs import metrics
+from sb3_worldvln.envs.config import EnvConfig
+from sb3_worldvln.envs.core import SimulatorCore
+from sb3_worldvln.envs.tasks import INDOOR_DIFFICULTIES, UAVFLOW_CLASSES, episode_category, num_episodes
+
+SUITE_ALIASES = {"uavflow": "uavflow", "indoor": "indoor", "worldvln/UAVFlow-v0": "uavflow",
+                 "worldvln/IndoorUAV-v0": "indoor"}
+CLASS_TITLES = {
+    "approach": "Approach", "retreat": "Retreat", "pass": "Pass", "land": "Land", "turn": "Turn",
+    "move": "Move", "shift": "Shift", "rotate": "Rotate", "surround": "Surround", "ascend_descend": "A/D",
+    "easy": "Easy", "medium": "Medium", "hard": "Hard",
+}
+
+
+class Policy(Protocol):
+    def act(self, obs: dict[str, np.ndarray], infos: Sequence[dict]) -> np.ndarray: ...
+
+
+class OraclePolicy:
+    """The analytic expert (``info["expert_action"]``): the upper bound, 100% by construction."""
+
+    name = "oracle"
+
+    def act(self, obs, infos):
+        return np.stack([info["expert_action"] for info in infos])
+
+
+class HoverPolicy:
+    """Never moves: stops at once. Must stay near 0% SR on every suite."""
+
+    name = "hover"
+
+    def act(self, obs, infos):
+        return np.zeros((len(infos), *infos[0]["expert_action"].shape), np.float32)
+
+
+class RandomPolicy:
+    """Uniform random waypoints in [-1, 1]."""
+
+    name = "random"
+
+    def __init__(self, seed: int = 0) -> None:
+        self.rng = np.random.default_rng(seed)
+
+    def act(self, obs, infos):
+        shape = (len(infos), *infos[0]["expert_action"].shape)
+        return self.rng.uniform(-1.0, 1.0, shape).astype(np.float32)
+
+
+class SB3Policy:
+    """Any Stable-Baselines3 model (``model.predict``), deterministic by default."""
+
+    def __init__(self, model, deterministic: bool = True, name: str = "model") -> None:
+        self.model = model
+        self.deterministic = deterministic
+        self.name = name
+
+    def act(self, obs, infos):
+        actions, _ = self.model.predict(obs, deterministic=self.deterministic)
+        return np.asarray(actions, np.float32).reshape(len(infos), *infos[0]["expert_action"].shape)
+
+
+BASELINES = {"oracle": OraclePolicy, "hover": HoverPolicy, "random": RandomPolicy}
+
+
+@dataclass
+class EvalResult:
+    """Per-episode records and their aggregate for one policy on one split."""
+
+    suite: str
+    split: str
+    instructions: str
+    policy: str
+    episodes: list[dict] = field(default_factory=list)
+
+    @property
+    def group_key(self) -> str:
+        return "class_id" if self.suite == "uavflow" else "difficulty"
+
+    def summary(self) -> dict:
+        """JSON-ready summary: overall ``sr``, ``sr_1m``, ``ne``, ``ndtw`` and per-class ``classes``."""
+        agg = metrics.aggregate(self.episodes, self.group_key)
+        overall = agg["overall"]
+        ndtw_key = "ndtw_weighted" if self.suite == "indoor" else "ndtw"
+        classes = {g: {"n": s["n"], "sr": s["sr"], "sr_1m": s["sr_1m"], "ne": s["ne"], "ndtw": s[ndtw_key]}
+                   for g, s in agg["groups"].items()}
+        return {
+            "suite": self.suite, "split": self.split, "instructions": self.instructions, "policy": self.policy,
+            "episodes": len(self.episodes), "sr": overall["sr"], "sr_1m": overall["sr_1m"],
+            "ne": overall["ne"], "ndtw": overall[ndtw_key], "sdtw": overall["sdtw"], "classes": classes,
+        }
+
+
+def evaluate(policy: Policy, suite: str, split: str = "test", instructions: str = "fixed",
+             episodes: int | Sequence[int] | None = None, n_envs: int = 16, progress: bool = True,
+             name: str | None = None, **env_config) -> EvalResult:
+    """Run ``policy`` once on each episode of a split.
+
+    :param suite: ``"uavflow"`` or ``"indoor"`` (or their env ids).
+    :param split: ``"val"`` or ``"test"`` (fixed sets), or ``"train"`` with explicit ids.
+    :param instructions: ``"fixed"``, ``"open"`` or a user instruction file.
+    :param episodes: how many (the first N of the split, in a class-balanced order), an explicit list of
+        ids, or None for the whole split.
+    :param n_envs: episodes simulated side by side.
+    :param env_config: :class:`~sb3_worldvln.envs.config.EnvConfig` fields (must match the model's).
+    """
+    if suite not in SUITE_ALIASES:
+        raise ValueError(f"suite={suite!r} is not valid; choose one of {sorted(SUITE_ALIASES)}")
+    suite = SUITE_ALIASES[suite]
+    ids = _episode_ids(suite, split, episodes)
+    config = EnvConfig.from_kwargs(suite=suite, **env_config)
+    n_envs = max(1, min(n_envs, len(ids)))
+    core = SimulatorCore(config, n_envs, split=split, instructions=instructions)
+    result = EvalResult(suite, split, instructions, name or getattr(policy, "name", type(policy).__name__))
+    rng = np.random.default_rng(0)  # never drawn from: every reset names its episode
+    pending = list(ids)
+    infos = core.reset_slots(list(range(n_envs)), [rng] * n_envs,
+                             [{"episode_id": pending.pop(0)} for _ in range(n_envs)])
+    running = set(range(n_envs))
+    bar = tqdm(total=len(ids), desc=f"eval {result.policy} {suite}/{split}", disable=not progress, unit="ep")
+    while running:
+        actions = core.check_actions(policy.act(core.observations(), infos))
+        _, terminated, truncated, infos = core.step(actions)
+        for i in sorted(running):
+            if terminated[i] or truncated[i]:
+                result.episodes.append(_record(infos[i], result.group_key))
+                bar.update(1)
+                if pending:
+                    infos[i] = core.reset_slots([i], [rng], [{"episode_id": pending.pop(0)}])[0]
+                else:
+                    running.discard(i)  # a finished slot idles in place; its steps are ignored
+    bar.close()
+    result.episodes.sort(key=lambda r: r["episode_id"])
+    return result
+
+
+def _episode_ids(suite: str, split: str, episodes) -> list[int]:
+    total = num_episodes(suite, split)
+    if episodes is None:
+        if total is None:
+            raise ValueError("the train split is open-ended: pass episodes as a count or a list of ids")
+        return list(range(total))
+    if isinstance(episodes, (int, np.integer)):
+        if episodes < 1:
+            raise ValueError(f"episodes={episodes} must be >= 1")
+        if total is None:
+            return list(range(int(episodes)))
+        return balanced_order(suite, split)[: int(episodes)]
+    ids = [int(e) for e in episodes]
+    if not ids:
+        raise ValueError("episodes is an empty list")
+    return ids
+
+
+def balanced_order(suite: str, split: str) -> list[int]:
+    """All ids of a fixed split, round-robin over its classes, so any prefix covers every class."""
+    by_class: dict[str, list[int]] = {}
+    for i in range(num_episodes(suite, split)):
+        by_class.setdefault(episode_category(suite, split, i), []).append(i)
+    order = []
+    for rank in range(max(len(v) for v in by_class.values())):
+        order += [ids[rank] for ids in by_class.values() if rank < len(ids)]
+    return order
+
+
+def _record(info: dict, group_key: str) -> dict:
+    return {"episode_id": info["episode_id"], group_key: info[group_key],
+            "instruction": info["instruction_text"], **info["metrics"]}
+
+
+# ------------------------------------------------------------------------------------------ tables
+
+
+def format_table(summaries: Sequence[dict], metric: str = "sr") -> str:
+    """Markdown table, one row per summary (a policy / instruction style), one column per class, then the
+    average over episodes — the layout of the paper's Table 1 (UAV-Flow) and IndoorUAV table."""
+    if not summaries:
+        raise ValueError("format_table needs at least one summary")
+    suite = summaries[0]["suite"]
+    groups = UAVFLOW_CLASSES if suite == "uavflow" else INDOOR_DIFFICULTIES
+    head = ["Policy", "Instr."] + [CLASS_TITLES[g] for g in groups] + ["Avg"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for s in summaries:
+        cells = [s["policy"], s["instructions"] if len(s["instructions"]) < 12 else "file"]
+        for g in groups:
+            cells.append(_fmt(s["classes"][g][metric]) if g in s["classes"] else "-")
+        cells.append(_fmt(s[metric]))
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def format_overview(summaries: Sequence[dict]) -> str:
+    """Markdown table of the overall SR, SR@1m, NE and nDTW of each summary."""
+    lines = ["| Policy | Suite | Split | Instr. | Episodes | SR % | SR@1m % | NE (m) | nDTW |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for s in summaries:
+        lines.append(f"| {s['policy']} | {s['suite']} | {s['split']} | {s['instructions']} | {s['episodes']} | "
+                     f"{_fmt(s['sr'])} | {_fmt(s['sr_1m'])} | {s['ne']:.2f} | {s['ndtw']:.3f} |")
+    return "\n".join(lines)
+
+
+def _fmt(value: float) -> str:
+    return f"{value:.1f}"

@@ -1,0 +1,56 @@
+"""Benchmark protocol: baselines, summaries, tables, class-balanced subsets."""
+
+import numpy as np
+import pytest
+from sb3_worldvln.envs.tasks import UAVFLOW_CLASSES, episode_category
+
+from sb3_worldvln import evaluation as ev
+
+SMALL = {"height": 24, "width": 24}
+
+
+def test_balanced_order_covers_every_class_early_and_every_id_once():
+    order = ev.balanced_order("uavflow", "test")
+    assert sorted(order) == list(range(273))
+    assert {episode_category("uavflow", "test", i) for i in order[:10]} == set(UAVFLOW_CLASSES)
+
+
+def test_oracle_hover_random_on_a_subset():
+    ids = ev.balanced_order("uavflow", "val")[:10]
+    oracle = ev.evaluate(ev.OraclePolicy(), "uavflow", "val", episodes=ids, n_envs=4, progress=False, **SMALL)
+    hover = ev.evaluate(ev.HoverPolicy(), "uavflow", "val", episodes=ids, n_envs=4, progress=False, **SMALL)
+    s_oracle, s_hover = oracle.summary(), hover.summary()
+    assert s_oracle["sr"] == 100.0 and s_oracle["ndtw"] == pytest.approx(1.0)
+    assert s_hover["sr"] == 0.0 and s_hover["episodes"] == 10
+    assert sorted(r["episode_id"] for r in oracle.episodes) == sorted(ids)
+    assert set(s_oracle["classes"]) == set(UAVFLOW_CLASSES)
+    for stats in s_oracle["classes"].values():
+        assert set(stats) >= {"n", "sr", "ne", "ndtw"}
+    # NE of hover is the mean start-to-goal distance, which is what the oracle travels in the end.
+    assert s_hover["ne"] == pytest.approx(np.mean([r["ne"] for r in hover.episodes]))
+
+
+def test_indoor_summary_uses_difficulties_and_weighted_ndtw():
+    result = ev.evaluate(ev.OraclePolicy(), "worldvln/IndoorUAV-v0", "test", episodes=3, n_envs=2,
+                         progress=False, **SMALL)
+    summary = result.summary()
+    assert set(summary["classes"]) == {"easy", "medium", "hard"}
+    assert summary["ndtw"] == pytest.approx(1.0)
+    table = ev.format_table([summary])
+    assert table.splitlines()[0] == "| Policy | Instr. | Easy | Medium | Hard | Avg |"
+    assert "| oracle | fixed | 100.0 | 100.0 | 100.0 | 100.0 |" in table
+
+
+def test_random_policy_is_reproducible_given_its_seed():
+    a = ev.evaluate(ev.RandomPolicy(3), "uavflow", "val", episodes=4, n_envs=2, progress=False, **SMALL)
+    b = ev.evaluate(ev.RandomPolicy(3), "uavflow", "val", episodes=4, n_envs=2, progress=False, **SMALL)
+    assert [r["ne"] for r in a.episodes] == [r["ne"] for r in b.episodes]
+
+
+@pytest.mark.parametrize("kwargs,match", [
+    ({"suite": "mars"}, "suite"), ({"suite": "uavflow", "split": "train"}, "open-ended"),
+    ({"suite": "uavflow", "episodes": 0}, "episodes"),
+])
+def test_bad_arguments_are_named(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        ev.evaluate(ev.HoverPolicy(), progress=False, **kwargs)
