@@ -14,6 +14,7 @@ from gymnasium import spaces
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.on_policy_algorithm import OnPolicyAlgorithm
 from stable_baselines3.common.policies import ActorCriticPolicy, BasePolicy, MultiInputActorCriticPolicy
+from stable_baselines3.common.save_util import load_from_zip_file
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 from stable_baselines3.common.utils import FloatSchedule, obs_as_tensor
 from stable_baselines3.common.vec_env import VecEnv
@@ -289,6 +290,21 @@ class GRPO(OnPolicyAlgorithm):
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         return ["policy", "policy.optimizer", "ref_policy"], []
+
+    def set_parameters(
+        self, load_path_or_dict: str | dict[str, Any], exact_match: bool = True, device: th.device | str = "auto"
+    ) -> None:
+        """Load parameters (see ``BaseAlgorithm.set_parameters``). Parameters without a reference policy
+        (a PPO or stage-1 checkpoint, loaded with ``exact_match=False``) make the loaded policy the
+        reference too, so GRPO regularises towards the checkpoint it starts from, not towards the
+        random initialisation."""
+        if isinstance(load_path_or_dict, dict):
+            params = load_path_or_dict
+        else:
+            _, params, _ = load_from_zip_file(load_path_or_dict, device=device, load_data=False)
+        super().set_parameters(params, exact_match=exact_match, device=device)
+        if "ref_policy" not in params and "policy" in params:
+            self.ref_policy.load_state_dict(self.policy.state_dict())
 
     # -------------------------------------------------------------------------------- rollouts
     def collect_rollouts(

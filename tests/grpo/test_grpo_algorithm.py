@@ -238,3 +238,16 @@ def test_latent_mode_stores_extras_and_evaluates_segments():
     model.train()
     assert not th.equal(model.policy.latent_logits, logits)
     assert th.equal(model.ref_policy.latent_logits, logits)
+
+
+def test_starting_from_a_ppo_checkpoint_makes_it_the_reference(tmp_path):
+    from stable_baselines3 import PPO
+
+    ppo = PPO("MultiInputPolicy", make_vec_env(4), n_steps=16, batch_size=16, policy_kwargs=dict(net_arch=[16]))
+    ppo.learn(32)
+    ppo.save(tmp_path / "ppo")
+    model = GRPO("MultiInputPolicy", make_vec_env(4), **SMALL)
+    model.set_parameters(str(tmp_path / "ppo.zip"), exact_match=False)
+    expected = ppo.policy.state_dict()
+    for module in (model.policy, model.ref_policy):
+        assert all(th.equal(v, expected[k]) for k, v in module.state_dict().items())
