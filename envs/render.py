@@ -177,23 +177,77 @@ def _bounding_sphere(kind, q):
     return x, y, z, float(q[3])
 
 
+# Per-camera primitive record, columns of ``cam_geo``: bounding sphere in camera coordinates (right,
+# up, forward, radius), the nearest distance any hit can have, then the primitive's parameters made
+# relative to the camera origin (so each ray test starts from precomputed differences):
+#   box:      lo_x, lo_y, lo_z, hi_x, hi_y, hi_z (minus the origin)
+#   cylinder: ox - cx, oy - cy, (ox - cx)^2 + (oy - cy)^2 - r^2, z0 - oz, z1 - oz, r^2, r
+#   sphere:   ox - cx, oy - cy, oz - cz, |o - c|^2 - r^2, r
+#   disc:     z + DISC_LIFT - oz, ox - cx, oy - cy, r^2
+G_SPHERE, G_NEAR, G_REL, G_WIDTH = 0, 4, 5, 12
+GROUND = 1 << 30  # "primitive index" of the ground: primitives win ties with it, as in the references
+
+
 @njit(cache=True, fastmath=True)
-def _hit(kind, q, ox, oy, oz, dx, dy, dz):
-    """Nearest hit distance > T_MIN (FAR on a miss) and a face code for :func:`_normal`."""
+def _camera_record(kind, q, ox, oy, oz, geo):
+    """Fill the relative-parameter columns of one ``cam_geo`` row."""
+    g = geo[G_REL:]
+    if kind == PRIM_BOX:
+        g[0] = q[0] - q[3] - ox
+        g[1] = q[1] - q[4] - oy
+        g[2] = q[2] - q[5] - oz
+        g[3] = q[0] + q[3] - ox
+        g[4] = q[1] + q[4] - oy
+        g[5] = q[2] + q[5] - oz
+    elif kind == PRIM_CYLINDER:
+        rx = ox - q[0]
+        ry = oy - q[1]
+        g[0] = rx
+        g[1] = ry
+        g[2] = rx * rx + ry * ry - q[4] * q[4]
+        g[3] = q[2] - oz
+        g[4] = q[3] - oz
+        g[5] = q[4] * q[4]
+        g[6] = q[4]
+    elif kind == PRIM_SPHERE:
+        cx = ox - q[0]
+        cy = oy - q[1]
+        cz = oz - q[2]
+        g[0] = cx
+        g[1] = cy
+        g[2] = cz
+        g[3] = cx * cx + cy * cy + cz * cz - q[3] * q[3]
+        g[4] = q[3]
+    else:
+        g[0] = q[2] + DISC_LIFT - oz
+        g[1] = ox - q[0]
+        g[2] = oy - q[1]
+        g[3] = q[3] * q[3]
+
+
+@njit(cache=True, fastmath=True)
+def _hit(kind, geo, dx, dy, dz):
+    """Nearest hit distance > T_MIN (FAR on a miss) and a face code for :func:`_normal`.
+
+    ``geo`` is the primitive's ``cam_geo`` row; the ray starts at the camera origin.
+    """
+    g0 = geo[G_REL]
+    g1 = geo[G_REL + 1]
+    g2 = geo[G_REL + 2]
+    g3 = geo[G_REL + 3]
     if kind == PRIM_BOX:
         t_near, t_far, ax_near, ax_far = -FAR, FAR, 0, 0
         for a in range(3):
-            o_a = ox if a == 0 else (oy if a == 1 else oz)
             d_a = dx if a == 0 else (dy if a == 1 else dz)
-            lo = q[a] - q[3 + a]
-            hi = q[a] + q[3 + a]
+            lo = geo[G_REL + a]
+            hi = geo[G_REL + 3 + a]
             if abs(d_a) < PARALLEL_EPS:
-                if o_a < lo or o_a > hi:
+                if lo > 0.0 or hi < 0.0:
                     return FAR, 0
                 continue
             inv = 1.0 / d_a
-            t1 = (lo - o_a) * inv
-            t2 = (hi - o_a) * inv
+            t1 = lo * inv
+            t2 = hi * inv
             if t1 > t2:
                 t1, t2 = t2, t1
             if t1 > t_near:
@@ -208,44 +262,39 @@ def _hit(kind, q, ox, oy, oz, dx, dy, dz):
             return t_far, ax_far
         return FAR, 0
     if kind == PRIM_CYLINDER:
-        r = q[4]
-        rx = ox - q[0]
-        ry = oy - q[1]
+        z0 = geo[G_REL + 3]
+        z1 = geo[G_REL + 4]
+        r2 = geo[G_REL + 5]
         t = FAR
         face = 0
         a = dx * dx + dy * dy
         if a > PARALLEL_EPS:
-            b = rx * dx + ry * dy
-            c = rx * rx + ry * ry - r * r
-            disc = b * b - a * c
+            b = g0 * dx + g1 * dy
+            disc = b * b - a * g2
             if disc >= 0.0:
                 s = math.sqrt(disc)
                 t0 = (-b - s) / a
-                zt = oz + t0 * dz
-                if t0 > T_MIN and q[2] <= zt <= q[3]:
+                zt = t0 * dz
+                if t0 > T_MIN and z0 <= zt <= z1:
                     t = t0
                 else:
                     t1 = (-b + s) / a
-                    zt = oz + t1 * dz
-                    if t1 > T_MIN and q[2] <= zt <= q[3]:
+                    zt = t1 * dz
+                    if t1 > T_MIN and z0 <= zt <= z1:
                         t = t1
         if abs(dz) > PARALLEL_EPS:
-            for zc in (q[2], q[3]):
-                tc = (zc - oz) / dz
+            for zc in (z0, z1):
+                tc = zc / dz
                 if T_MIN < tc < t:
-                    hx = rx + tc * dx
-                    hy = ry + tc * dy
-                    if hx * hx + hy * hy <= r * r:
+                    hx = g0 + tc * dx
+                    hy = g1 + tc * dy
+                    if hx * hx + hy * hy <= r2:
                         t = tc
                         face = 1
         return t, face
     if kind == PRIM_SPHERE:
-        cx = ox - q[0]
-        cy = oy - q[1]
-        cz = oz - q[2]
-        b = cx * dx + cy * dy + cz * dz
-        c = cx * cx + cy * cy + cz * cz - q[3] * q[3]
-        disc = b * b - c
+        b = g0 * dx + g1 * dy + g2 * dz
+        disc = b * b - g3
         if disc < 0.0:
             return FAR, 0
         s = math.sqrt(disc)
@@ -258,43 +307,41 @@ def _hit(kind, q, ox, oy, oz, dx, dy, dz):
     # PRIM_DISC
     if dz >= -PARALLEL_EPS:
         return FAR, 0
-    t = (q[2] + DISC_LIFT - oz) / dz
+    t = g0 / dz
     if t <= T_MIN:
         return FAR, 0
-    hx = ox + t * dx - q[0]
-    hy = oy + t * dy - q[1]
-    if hx * hx + hy * hy > q[3] * q[3]:
+    hx = g1 + t * dx
+    hy = g2 + t * dy
+    if hx * hx + hy * hy > g3:
         return FAR, 0
     return t, 0
 
 
 @njit(cache=True, fastmath=True)
-def _normal(kind, face, q, ox, oy, oz, dx, dy, dz, t):
+def _normal(kind, face, geo, dx, dy, dz, t):
     """Unit normal at the hit, facing the ray."""
-    nx = 0.0
-    ny = 0.0
-    nz = 0.0
     if kind == PRIM_BOX:
         d_a = dx if face == 0 else (dy if face == 1 else dz)
         v = -1.0 if d_a > 0 else 1.0
         if face == 0:
-            nx = v
-        elif face == 1:
-            ny = v
-        else:
-            nz = v
-        return nx, ny, nz
+            return v, 0.0, 0.0
+        if face == 1:
+            return 0.0, v, 0.0
+        return 0.0, 0.0, v
+    if kind == PRIM_DISC:
+        return 0.0, 0.0, 1.0
     if kind == PRIM_CYLINDER:
         if face == 1:
             return 0.0, 0.0, (-1.0 if dz > 0 else 1.0)
-        nx = (ox + t * dx - q[0]) / q[4]
-        ny = (oy + t * dy - q[1]) / q[4]
-    elif kind == PRIM_SPHERE:
-        nx = (ox + t * dx - q[0]) / q[3]
-        ny = (oy + t * dy - q[1]) / q[3]
-        nz = (oz + t * dz - q[2]) / q[3]
+        r = geo[G_REL + 6]
+        nx = (geo[G_REL] + t * dx) / r
+        ny = (geo[G_REL + 1] + t * dy) / r
+        nz = 0.0
     else:
-        return 0.0, 0.0, 1.0
+        r = geo[G_REL + 4]
+        nx = (geo[G_REL] + t * dx) / r
+        ny = (geo[G_REL + 1] + t * dy) / r
+        nz = (geo[G_REL + 2] + t * dz) / r
     if nx * dx + ny * dy + nz * dz > 0.0:
         return -nx, -ny, -nz
     return nx, ny, nz
@@ -304,68 +351,6 @@ def _normal(kind, face, q, ox, oy, oz, dx, dy, dz, t):
 def _to_u8(c):
     c = min(max(c, 0.0), 1.0)
     return np.uint8(int(c * 255.0 + 0.5))
-
-
-@njit(cache=True, fastmath=True)
-def _shade_pixel(
-    kinds, params, colours, prims, n_prims, roads, cam_roads, n_roads, s, ground_colour, road_colour,
-    sky_horizon, sky_zenith, fog_colour, light_dir, scalars, ox, oy, oz, dx, dy, dz,
-):
-    """RGB in [0, 1] of one ray, tested against ``prims[:n_prims]`` and roads ``cam_roads[:n_roads]``."""
-    fog_start = scalars[s, 2]
-    fog_end = scalars[s, 3]
-    best_t = FAR
-    best_k = -1
-    best_face = 0
-    for m in range(n_prims):
-        k = prims[m]
-        t, face = _hit(kinds[k], params[k], ox, oy, oz, dx, dy, dz)
-        if t < best_t and t < fog_end:
-            best_t, best_k, best_face = t, k, face
-    ground = False
-    if oz > 0.0 and dz < -PARALLEL_EPS:
-        tg = -oz / dz
-        if tg < best_t:
-            best_t = tg
-            ground = True
-    if not ground and best_k < 0:
-        sky = min(max(dz, 0.0), 1.0)
-        return (sky_horizon[s, 0] + (sky_zenith[s, 0] - sky_horizon[s, 0]) * sky,
-                sky_horizon[s, 1] + (sky_zenith[s, 1] - sky_horizon[s, 1]) * sky,
-                sky_horizon[s, 2] + (sky_zenith[s, 2] - sky_horizon[s, 2]) * sky)
-    fog = min(max((best_t - fog_start) / (fog_end - fog_start), 0.0), 1.0)
-    if fog >= 1.0:
-        return float(fog_colour[s, 0]), float(fog_colour[s, 1]), float(fog_colour[s, 2])
-    if ground:
-        gx = ox + best_t * dx
-        gy = oy + best_t * dy
-        on_road = False
-        for m in range(n_roads):
-            r = cam_roads[m]
-            if roads[r, 0] <= gx <= roads[r, 2] and roads[r, 1] <= gy <= roads[r, 3]:
-                on_road = True
-                break
-        if on_road:
-            ar, ag, ab = road_colour[s, 0], road_colour[s, 1], road_colour[s, 2]
-        else:
-            tile = scalars[s, 0]
-            parity = (math.floor(gx / tile) + math.floor(gy / tile)) % 2.0
-            factor = 1.0 + scalars[s, 1] if parity == 0.0 else 1.0 - scalars[s, 1]
-            ar = ground_colour[s, 0] * factor
-            ag = ground_colour[s, 1] * factor
-            ab = ground_colour[s, 2] * factor
-        lam = light_dir[s, 2]
-    else:
-        nx, ny, nz = _normal(kinds[best_k], best_face, params[best_k], ox, oy, oz, dx, dy, dz, best_t)
-        ar, ag, ab = colours[best_k, 0], colours[best_k, 1], colours[best_k, 2]
-        lam = nx * light_dir[s, 0] + ny * light_dir[s, 1] + nz * light_dir[s, 2]
-    ambient = scalars[s, 4]
-    shade = ambient + (1.0 - ambient) * max(lam, 0.0)
-    r = ar * shade
-    g = ag * shade
-    b = ab * shade
-    return (r + (fog_colour[s, 0] - r) * fog, g + (fog_colour[s, 1] - g) * fog,
-            b + (fog_colour[s, 2] - b) * fog)
 
 
 @njit(cache=True, fastmath=True)
@@ -381,6 +366,53 @@ def _sphere_in_frustum(a, b, c, radius, focal, px_left, px_right, py_top, py_bot
     return b * focal + py_bottom * c >= -radius * math.sqrt(focal * focal + py_bottom * py_bottom)
 
 
+@njit(cache=True, fastmath=True)
+def _cull_camera(
+    kinds, params, roads, first, last, road_first, road_last, cam, focal, half_w, half_h, fog_end, cam_k,
+    cam_geo, cam_roads,
+):
+    """Fill ``cam_k`` / ``cam_geo`` with the primitives ``first:last`` this camera can see, nearest
+    first, and ``cam_roads`` with the roads ``road_first:road_last`` it can see; returns both counts."""
+    ox, oy, oz = cam[0], cam[1], cam[2]
+    n = np.int64(0)  # not a literal 0: keeps numba from compiling callees for a Literal[int] too
+    for k in range(first, last):
+        cx, cy, cz, radius = _bounding_sphere(kinds[k], params[k])
+        vx, vy, vz = cx - ox, cy - oy, cz - oz
+        near = math.sqrt(vx * vx + vy * vy + vz * vz) - radius
+        if near > fog_end:
+            continue
+        a = vx * cam[6] + vy * cam[7] + vz * cam[8]
+        b = vx * cam[9] + vy * cam[10] + vz * cam[11]
+        c = vx * cam[3] + vy * cam[4] + vz * cam[5]
+        if not _sphere_in_frustum(a, b, c, radius, focal, -half_w, half_w, -half_h, half_h):
+            continue
+        # insertion sort by nearest distance (tens of primitives: cheaper than argsort + gather)
+        i = n
+        while i > 0 and cam_geo[i - 1, G_NEAR] > near:
+            cam_k[i] = cam_k[i - 1]
+            for col in range(G_WIDTH):
+                cam_geo[i, col] = cam_geo[i - 1, col]
+            i -= 1
+        cam_k[i] = k
+        geo = cam_geo[i]
+        geo[G_SPHERE] = a
+        geo[G_SPHERE + 1] = b
+        geo[G_SPHERE + 2] = c
+        geo[G_SPHERE + 3] = radius
+        geo[G_NEAR] = near
+        _camera_record(kinds[k], params[k], ox, oy, oz, geo)
+        n += 1
+    # a road entirely beyond fog_end (horizontally) only ever shows fully fogged ground
+    n_roads = np.int64(0)
+    for r in range(road_first, road_last):
+        ex = max(roads[r, 0] - ox, 0.0, ox - roads[r, 2])
+        ey = max(roads[r, 1] - oy, 0.0, oy - roads[r, 3])
+        if ex * ex + ey * ey <= fog_end * fog_end:
+            cam_roads[n_roads] = r
+            n_roads += 1
+    return n, n_roads
+
+
 @njit(parallel=True, fastmath=True, cache=True)
 def _render_kernel(
     kinds, params, colours, offsets, roads, road_offsets, ground_colour, road_colour, sky_horizon,
@@ -388,91 +420,129 @@ def _render_kernel(
 ):
     """Fill ``out`` (B, H, W, 3) uint8; ``order`` is a permutation of the B * tiles tasks."""
     n_cams, height, width = out.shape[0], out.shape[1], out.shape[2]
-    max_prims = 0
-    max_roads = 0
+    max_prims = 1
+    max_roads = 1
     for s in range(offsets.shape[0] - 1):
         max_prims = max(max_prims, offsets[s + 1] - offsets[s])
         max_roads = max(max_roads, road_offsets[s + 1] - road_offsets[s])
-    # Per camera: the primitives that can be seen at all (bounding sphere within fog_end and the
-    # frustum), with their bounding spheres in camera coordinates for the per-tile test.
-    cam_prims = np.empty((n_cams, max(max_prims, 1)), np.int32)
-    cam_sphere = np.empty((n_cams, max(max_prims, 1), 4))
+    cam_k = np.empty((n_cams, max_prims), np.int32)
+    cam_geo = np.empty((n_cams, max_prims, G_WIDTH))
     cam_n = np.zeros(n_cams, np.int64)
-    cam_roads = np.empty((n_cams, max(max_roads, 1)), np.int32)
+    cam_roads = np.empty((n_cams, max_roads), np.int32)
     cam_nroads = np.zeros(n_cams, np.int64)
-    half_w = 0.5 * width
-    half_h = 0.5 * height
     for cam in prange(n_cams):
         s = scene_index[cam]
-        ox, oy, oz = cams[cam, 0], cams[cam, 1], cams[cam, 2]
-        fog_end = scalars[s, 3]
-        n = 0
-        for k in range(offsets[s], offsets[s + 1]):
-            cx, cy, cz, radius = _bounding_sphere(kinds[k], params[k])
-            vx, vy, vz = cx - ox, cy - oy, cz - oz
-            if math.sqrt(vx * vx + vy * vy + vz * vz) - radius > fog_end:
-                continue
-            a = vx * cams[cam, 6] + vy * cams[cam, 7] + vz * cams[cam, 8]
-            b = vx * cams[cam, 9] + vy * cams[cam, 10] + vz * cams[cam, 11]
-            c = vx * cams[cam, 3] + vy * cams[cam, 4] + vz * cams[cam, 5]
-            if _sphere_in_frustum(a, b, c, radius, focal, -half_w, half_w, -half_h, half_h):
-                cam_prims[cam, n] = k
-                cam_sphere[cam, n, 0] = a
-                cam_sphere[cam, n, 1] = b
-                cam_sphere[cam, n, 2] = c
-                cam_sphere[cam, n, 3] = radius
-                n += 1
-        cam_n[cam] = n
-        # a road entirely beyond fog_end (horizontally) only ever shows fully fogged ground
-        n = 0
-        for r in range(road_offsets[s], road_offsets[s + 1]):
-            ex = max(roads[r, 0] - ox, 0.0, ox - roads[r, 2])
-            ey = max(roads[r, 1] - oy, 0.0, oy - roads[r, 3])
-            if ex * ex + ey * ey <= fog_end * fog_end:
-                cam_roads[cam, n] = r
-                n += 1
-        cam_nroads[cam] = n
-
+        cam_n[cam], cam_nroads[cam] = _cull_camera(
+            kinds, params, roads, offsets[s], offsets[s + 1], road_offsets[s], road_offsets[s + 1], cams[cam],
+            focal, 0.5 * width, 0.5 * height, scalars[s, 3], cam_k[cam], cam_geo[cam], cam_roads[cam],
+        )
     tiles_x = (width + TILE - 1) // TILE
-    tiles_y = (height + TILE - 1) // TILE
-    n_tiles = tiles_x * tiles_y
+    n_tiles = tiles_x * ((height + TILE - 1) // TILE)
     for task in prange(n_cams * n_tiles):
         job = order[task]
         cam = job // n_tiles
         tile = job % n_tiles
-        i0 = (tile // tiles_x) * TILE
-        j0 = (tile % tiles_x) * TILE
-        i1 = min(i0 + TILE, height)
-        j1 = min(j0 + TILE, width)
-        s = scene_index[cam]
-        prims = np.empty(max(cam_n[cam], 1), np.int32)
-        n_prims = 0
-        for m in range(cam_n[cam]):
-            if _sphere_in_frustum(cam_sphere[cam, m, 0], cam_sphere[cam, m, 1], cam_sphere[cam, m, 2],
-                                  cam_sphere[cam, m, 3], focal, j0 - half_w, j1 - half_w, i0 - half_h,
-                                  i1 - half_h):
-                prims[n_prims] = cam_prims[cam, m]
-                n_prims += 1
-        ox, oy, oz = cams[cam, 0], cams[cam, 1], cams[cam, 2]
-        for i in range(i0, i1):
-            py = i + 0.5 - half_h
-            for j in range(j0, j1):
-                px = j + 0.5 - half_w
-                dx = focal * cams[cam, 3] + px * cams[cam, 6] - py * cams[cam, 9]
-                dy = focal * cams[cam, 4] + px * cams[cam, 7] - py * cams[cam, 10]
-                dz = focal * cams[cam, 5] + px * cams[cam, 8] - py * cams[cam, 11]
-                norm = math.sqrt(dx * dx + dy * dy + dz * dz)
-                dx /= norm
-                dy /= norm
-                dz /= norm
-                r, g, b = _shade_pixel(
-                    kinds, params, colours, prims, n_prims, roads, cam_roads[cam], cam_nroads[cam], s,
-                    ground_colour, road_colour, sky_horizon, sky_zenith, fog_colour, light_dir, scalars,
-                    ox, oy, oz, dx, dy, dz,
-                )
-                out[cam, i, j, 0] = _to_u8(r)
-                out[cam, i, j, 1] = _to_u8(g)
-                out[cam, i, j, 2] = _to_u8(b)
+        _render_tile(kinds, colours, cam_k[cam], cam_geo[cam], cam_n[cam], roads, cam_roads[cam], cam_nroads[cam],
+                     scene_index[cam], ground_colour, road_colour, sky_horizon, sky_zenith, fog_colour, light_dir,
+                     scalars, cams[cam], focal, (tile // tiles_x) * TILE, (tile % tiles_x) * TILE, out[cam])
+
+
+@njit(cache=True, fastmath=True)
+def _render_tile(
+    kinds, colours, cam_k, cam_geo, cam_n, roads, cam_roads, n_roads, s, ground_colour, road_colour,
+    sky_horizon, sky_zenith, fog_colour, light_dir, scalars, cam, focal, i0, j0, out,
+):
+    """Trace, shade and write the TILE x TILE pixels from (i0, j0) of one camera's (H, W, 3) frame.
+
+    The camera's primitives ``cam_k[:cam_n]`` / ``cam_geo[:cam_n]`` (nearest first) are culled
+    against the tile's frustum first; roads are ``cam_roads[:n_roads]``. The per-pixel code is
+    written out here, not called, so that it is compiled into the pixel loop (numba's own inlining
+    made the kernel several times slower to compile).
+    """
+    height, width = out.shape[0], out.shape[1]
+    half_w = 0.5 * width
+    half_h = 0.5 * height
+    i1 = min(i0 + TILE, height)
+    j1 = min(j0 + TILE, width)
+    local = np.empty(max(cam_n, 1), np.int32)
+    n_local = np.int64(0)
+    for m in range(cam_n):
+        if _sphere_in_frustum(cam_geo[m, 0], cam_geo[m, 1], cam_geo[m, 2], cam_geo[m, 3], focal, j0 - half_w,
+                              j1 - half_w, i0 - half_h, i1 - half_h):
+            local[n_local] = m
+            n_local += 1
+    ox, oy, oz = cam[0], cam[1], cam[2]
+    fog_start = scalars[s, 2]
+    fog_end = scalars[s, 3]
+    ambient = scalars[s, 4]
+    for i in range(i0, i1):
+        py = i + 0.5 - half_h
+        for j in range(j0, j1):
+            px = j + 0.5 - half_w
+            dx = focal * cam[3] + px * cam[6] - py * cam[9]
+            dy = focal * cam[4] + px * cam[7] - py * cam[10]
+            dz = focal * cam[5] + px * cam[8] - py * cam[11]
+            norm = math.sqrt(dx * dx + dy * dy + dz * dz)
+            dx /= norm
+            dy /= norm
+            dz /= norm
+            # nearest hit: the ground first, then primitives until none can be nearer
+            best_t = FAR
+            best_k = GROUND
+            best_m = -1
+            best_face = np.int64(0)
+            if oz > 0.0 and dz < -PARALLEL_EPS:
+                best_t = -oz / dz
+            limit = min(best_t, fog_end)
+            for n in range(n_local):
+                m = local[n]
+                if cam_geo[m, G_NEAR] > limit:
+                    break
+                k = cam_k[m]
+                t, face = _hit(kinds[k], cam_geo[m], dx, dy, dz)
+                if t < fog_end and (t < best_t or (t == best_t and k < best_k)):
+                    best_t, best_k, best_m, best_face = t, k, m, face
+                    limit = best_t
+            if best_t >= FAR:
+                sky = min(max(dz, 0.0), 1.0)
+                r = sky_horizon[s, 0] + (sky_zenith[s, 0] - sky_horizon[s, 0]) * sky
+                g = sky_horizon[s, 1] + (sky_zenith[s, 1] - sky_horizon[s, 1]) * sky
+                b = sky_horizon[s, 2] + (sky_zenith[s, 2] - sky_horizon[s, 2]) * sky
+            else:
+                fog = min(max((best_t - fog_start) / (fog_end - fog_start), 0.0), 1.0)
+                if best_m < 0:
+                    gx = ox + best_t * dx
+                    gy = oy + best_t * dy
+                    on_road = False
+                    for n in range(n_roads):
+                        q = cam_roads[n]
+                        if roads[q, 0] <= gx <= roads[q, 2] and roads[q, 1] <= gy <= roads[q, 3]:
+                            on_road = True
+                            break
+                    if on_road:
+                        r, g, b = road_colour[s, 0], road_colour[s, 1], road_colour[s, 2]
+                    else:
+                        tile = scalars[s, 0]
+                        parity = (math.floor(gx / tile) + math.floor(gy / tile)) % 2.0
+                        factor = 1.0 + scalars[s, 1] if parity == 0.0 else 1.0 - scalars[s, 1]
+                        r = ground_colour[s, 0] * factor
+                        g = ground_colour[s, 1] * factor
+                        b = ground_colour[s, 2] * factor
+                    lam = light_dir[s, 2]
+                else:
+                    nx, ny, nz = _normal(kinds[best_k], best_face, cam_geo[best_m], dx, dy, dz, best_t)
+                    r, g, b = colours[best_k, 0], colours[best_k, 1], colours[best_k, 2]
+                    lam = nx * light_dir[s, 0] + ny * light_dir[s, 1] + nz * light_dir[s, 2]
+                shade = ambient + (1.0 - ambient) * max(lam, 0.0)
+                r = r * shade
+                g = g * shade
+                b = b * shade
+                r = r + (fog_colour[s, 0] - r) * fog
+                g = g + (fog_colour[s, 1] - g) * fog
+                b = b + (fog_colour[s, 2] - b) * fog
+            out[i, j, 0] = _to_u8(r)
+            out[i, j, 1] = _to_u8(g)
+            out[i, j, 2] = _to_u8(b)
 
 
 def numba_threads() -> int:
