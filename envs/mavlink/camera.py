@@ -131,6 +131,9 @@ class SimulatedCamera:
         self.pose_fn = pose_fn
         self.scene = scene
         self.renderer = renderer
+        # render once now: a JIT compile later would hold the GIL for seconds and starve the link's
+        # I/O thread (the supervisor would rightly call that a link loss)
+        renderer.render_scene(scene, np.array([[0.0, 0.0, 2.0, 0.0]]))
 
     def start(self) -> SimulatedCamera:
         return self

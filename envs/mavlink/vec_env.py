@@ -195,7 +195,6 @@ class MAVLinkVecEnv(VecEnv):
         log = FlightLog(c.log_dir, vehicle=i) if c.log_dir is not None else None
         supervisor = SafetySupervisor(link, s, on_event=(lambda ev: log.record("safety", **ev)) if log else None)
         vehicle = _Vehicle(i, link, supervisor, None, log)
-        link.connect()
         if hasattr(camera_spec, "read"):
             camera = camera_spec
         elif callable(camera_spec):
@@ -203,6 +202,7 @@ class MAVLinkVecEnv(VecEnv):
         else:
             camera = OpenCVCamera(camera_spec, c.height, c.width)
         vehicle.camera = camera.start() if hasattr(camera, "start") else camera
+        link.connect()  # after the camera: opening it may take seconds the link should not wait through
         return vehicle
 
     # ------------------------------------------------------------------ user API
