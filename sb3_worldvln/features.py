@@ -137,7 +137,11 @@ class WorldVLNExtractor(BaseFeaturesExtractor):
 
     def context(self, obs: dict[str, torch.Tensor]) -> ObservationContext:
         """Encode a (preprocessed) observation batch into the world model's cached context."""
-        text, text_mask = self.text_encoder(obs["instruction"])
+        ids = obs["instruction"]
+        # Trailing padding is masked everywhere, so dropping the columns no instruction uses is exact
+        # and saves world-model tokens (most instructions use well under half of the L ids).
+        used = int((ids != 0).any(0).nonzero().max().item()) + 1 if bool((ids != 0).any()) else 1
+        text, text_mask = self.text_encoder(ids[:, :used])
         state = obs["state"] if self.config.state_dim else None
         latents = self.clip_latents(obs["frames"])
         cache = self.world_model.context(text, text_mask, state, latents)

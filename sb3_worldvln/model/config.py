@@ -89,7 +89,7 @@ class WorldVLNConfig:
     text_layers: int = 2
     text_heads: int = 4
 
-    wm_width: int = 192
+    wm_width: int = 128
     wm_layers: int = 4
     wm_heads: int = 4
     max_clips: int = 8
