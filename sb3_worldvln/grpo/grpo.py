@@ -56,6 +56,11 @@ class GRPO(OnPolicyAlgorithm):
     GRPO is critic-free: the policy's value head (SB3's ActorCriticPolicy has one) is never in the
     loss, gets no gradient and stays as initialised.
 
+    The reference policy is a frozen copy of the policy as built; ``set_parameters`` from a checkpoint
+    without one (PPO, stage 1) copies the loaded policy into it, ``save``/``load`` keep it.
+    ``num_timesteps`` counts every step of every sub-env, masked steps included (they cost
+    simulation; ``rollout/masked_fraction`` says how many).
+
     Latent mode: a policy with ``sample_segment(obs) -> (actions, log_prob, extras)`` and
     ``evaluate_segment(obs, actions, extras) -> (log_prob, entropy)`` is sampled and evaluated
     through them; ``extras`` (e.g. sampled latent tokens, (N, ...) tensors) are stored per segment
@@ -188,6 +193,8 @@ class GRPO(OnPolicyAlgorithm):
             raise ValueError(
                 f"logprob_reduction={logprob_reduction!r} is not valid; choose one of {LOGPROB_REDUCTIONS}"
             )
+        if not advantage_eps > 0:
+            raise ValueError(f"advantage_eps={advantage_eps!r} must be > 0")
         if n_episodes is not None:
             _check_int("n_episodes", n_episodes, 1)
         self.n_rounds = n_rounds
