@@ -126,14 +126,24 @@ class WorldVLNExtractor(BaseFeaturesExtractor):
         if freeze_tokenizer:
             self.tokenizer.requires_grad_(False)
 
+    def split_clips(self, x: torch.Tensor) -> list[torch.Tensor]:
+        """Split (B, T_lat, ...) along latent frames into the first frame and clips of
+        ``clip_latent_frames``, counted back from the newest (the oldest clip may be partial)."""
+        per_clip = self.config.clip_latent_frames
+        history = x[:, 1:]
+        ends = list(range(history.shape[1], 0, -per_clip))[::-1]
+        return [x[:, :1], *(history[:, max(0, e - per_clip) : e] for e in ends)]
+
+    def clip_tokens(self, frames: torch.Tensor) -> list[list[torch.Tensor]]:
+        """Tokens per clip, per scale (B, t_c, rows, cols) of a video (B, 1 + n * r, H, W, 3): the
+        teacher-forcing input of :meth:`WorldModel.forward` (e.g. an observation's frames followed by
+        the next segment's K frames gives [first frame, context clips..., target clip])."""
+        per_scale = [self.split_clips(ids) for ids in self.tokenizer.encode(frames)]
+        return [list(scales) for scales in zip(*per_scale)]
+
     def clip_latents(self, frames: torch.Tensor) -> list[torch.Tensor]:
         """Observed clips (first frame, then context clips oldest first), each (B, t, C, h, w)."""
-        latent = self.tokenizer.embed(self.tokenizer.encode(frames))
-        per_clip = self.config.clip_latent_frames
-        history = latent[:, 1:]
-        starts = list(range(history.shape[1], 0, -per_clip))[::-1]
-        clips = [history[:, max(0, s - per_clip) : s] for s in starts]
-        return [latent[:, :1], *clips]
+        return self.split_clips(self.tokenizer.embed(self.tokenizer.encode(frames)))
 
     def context(self, obs: dict[str, torch.Tensor]) -> ObservationContext:
         """Encode a (preprocessed) observation batch into the world model's cached context."""

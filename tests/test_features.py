@@ -76,3 +76,20 @@ def test_extractor_serves_a_standard_sb3_policy():
                                    features_extractor_kwargs=dict(preset="tiny")))
     model.learn(8)
     assert model.predict(env.reset(), deterministic=True)[0].shape == (2, 8, 4)
+
+
+def test_clip_tokens_feed_teacher_forcing_and_match_the_policy_context():
+    torch.manual_seed(0)
+    env = FakeWorldVLNEnv()
+    extractor = WorldVLNExtractor(env.observation_space, preset="tiny").eval()
+    obs = _obs_batch(2)
+    nxt = torch.randint(0, 256, (2, 8, 32, 32, 3)).float()
+    clips = extractor.clip_tokens(torch.cat([obs["frames"], nxt], 1))
+    assert [c[0].shape[1] for c in clips] == [1, 2, 2]
+    text, mask = extractor.text_encoder(obs["instruction"])
+    logits = extractor.world_model(text, mask, obs["state"], clips, extractor.tokenizer.quantizer)
+    # Teacher-forced logits of the target clip's coarsest scale equal the cached context's first step.
+    ctx = extractor.context(obs)
+    pred = extractor.world_model.predict_clip(ctx.cache, extractor.tokenizer.quantizer, tokens=clips[2])
+    torch.testing.assert_close(pred.logits[0], logits[1][0], rtol=0, atol=1e-5)
+    torch.testing.assert_close(pred.logits[-1], logits[1][-1], rtol=0, atol=1e-5)
