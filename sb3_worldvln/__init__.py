@@ -5,6 +5,7 @@
 
 from sb3_worldvln.env_util import make_vec_env
 from sb3_worldvln.envs import AERIAL_VLN_IDS, EnvConfig
+from sb3_worldvln.grpo import GRPO
 
 __version__ = "0.1.0"
-__all__ = ["AERIAL_VLN_IDS", "EnvConfig", "__version__", "make_vec_env"]
+__all__ = ["AERIAL_VLN_IDS", "GRPO", "EnvConfig", "__version__", "make_vec_env"]

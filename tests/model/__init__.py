@@ -1,0 +1,1 @@
+"""Tests of model (a package so its test module names may repeat other folders')."""
