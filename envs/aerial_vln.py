@@ -6,6 +6,7 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
+
 from sb3_worldvln.envs.config import EnvConfig
 from sb3_worldvln.envs.core import SimulatorCore, action_space, observation_space
 from sb3_worldvln.envs.topdown import render_overview

@@ -11,6 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from gymnasium import spaces
+
 from sb3_worldvln.envs import metrics
 from sb3_worldvln.envs.config import SPLITS, EnvConfig
 from sb3_worldvln.envs.geometry import apply_waypoints, to_local, wrap_angle

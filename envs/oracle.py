@@ -11,6 +11,7 @@ back. Once at the final pose it outputs zeros, and a segment of zeros is the sto
 from __future__ import annotations
 
 import numpy as np
+
 from sb3_worldvln.envs.geometry import apply_waypoints, body_delta
 
 # Tolerances of the reachability test, so that float round-off never turns an exact move infeasible.

@@ -25,6 +25,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+
 from sb3_worldvln.envs.scene import (
     COLOURS,
     PRIM_BOX,

@@ -18,6 +18,7 @@ import functools
 from dataclasses import dataclass, field
 
 import numpy as np
+
 from sb3_worldvln.envs import procgen
 from sb3_worldvln.envs.config import SPLITS, SUITES
 from sb3_worldvln.envs.geometry import (

@@ -6,6 +6,7 @@ from collections.abc import Sequence
 
 import cv2
 import numpy as np
+
 from sb3_worldvln.envs.scene import PRIM_BOX, PRIM_DISC, Scene
 from sb3_worldvln.envs.tasks import get_scene
 

@@ -2,9 +2,9 @@
 
 import numpy as np
 import pytest
-from sb3_worldvln.envs.tasks import UAVFLOW_CLASSES, episode_category
 
 from sb3_worldvln import evaluation as ev
+from sb3_worldvln.envs.tasks import UAVFLOW_CLASSES, episode_category
 
 SMALL = {"height": 24, "width": 24}
 

@@ -4,6 +4,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+
 from sb3_worldvln.envs import instructions as ins
 from sb3_worldvln.envs.instructions import (
     CLASS_SLOTS,

@@ -3,6 +3,7 @@ import math
 
 import numpy as np
 import pytest
+
 from sb3_worldvln.envs import metrics as m
 
 DEG = math.pi / 180.0

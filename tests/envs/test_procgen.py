@@ -2,6 +2,7 @@ import itertools
 
 import numpy as np
 import pytest
+
 from sb3_worldvln.envs.procgen import (
     INDOOR_CLEARANCE,
     INDOOR_KINDS,

@@ -26,7 +26,8 @@ def test_fixed_split_sizes_and_class_counts():
     assert tasks.num_episodes("uavflow", "test") == 273
     counts = {}
     for i in range(273):
-        counts[tasks._category("uavflow", "test", i, None)] = counts.get(tasks._category("uavflow", "test", i, None), 0) + 1
+        category = tasks.episode_category("uavflow", "test", i)
+        counts[category] = counts.get(category, 0) + 1
     assert counts == tasks.UAVFLOW_TEST_COUNTS
     assert tasks.num_episodes("indoor", "test") == 300
     assert tasks.num_episodes("uavflow", "train") is None
@@ -42,7 +43,8 @@ def test_episode_is_a_pure_function_of_its_id():
 
 
 def test_splits_never_share_scenes():
-    seeds = {split: {tasks.scene_seed_for("uavflow", split, i) for i in range(500)} for split in ("train", "val", "test")}
+    seeds = {split: {tasks.scene_seed_for("uavflow", split, i) for i in range(500)}
+             for split in ("train", "val", "test")}
     assert not seeds["train"] & seeds["test"] and not seeds["train"] & seeds["val"]
     assert {s & 3 for s in seeds["test"]} == {2}
 

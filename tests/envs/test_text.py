@@ -4,6 +4,7 @@ import zlib
 
 import numpy as np
 import pytest
+
 from sb3_worldvln.envs import text
 from sb3_worldvln.envs.text import (
     APOSTROPHE_ID,

@@ -34,13 +34,15 @@ def test_same_as_dummy_vec_env_for_the_same_seeds_and_actions():
     dummy.seed(11)
     obs_b, obs_d = batched.reset(), dummy.reset()
     rng = np.random.default_rng(0)
+    infos_b = batched.reset_infos
     dones_seen = 0
     for step in range(10):
         for k in obs_b:
             np.testing.assert_array_equal(obs_b[k], obs_d[k], err_msg=f"{k} at step {step}")
         # Mix oracle and random actions so both stops, truncations and auto-resets happen.
-        experts = np.stack([info["expert_action"] for info in (batched.reset_infos if step == 0 else infos_b)])
-        actions = np.where(rng.random((n, 1, 1)) < 0.5, experts, rng.uniform(-1, 1, (n, 8, 4))).astype(np.float32)
+        experts = np.stack([info["expert_action"] for info in infos_b])
+        random = rng.uniform(-1, 1, (n, 8, 4))
+        actions = np.where(rng.random((n, 1, 1)) < 0.5, experts, random).astype(np.float32)
         obs_b, rew_b, done_b, infos_b = batched.step(actions)
         obs_d, rew_d, done_d, infos_d = dummy.step(actions)
         np.testing.assert_allclose(rew_b, rew_d, atol=1e-6)
