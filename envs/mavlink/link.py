@@ -25,6 +25,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
+
 from sb3_worldvln.envs.mavlink import modes
 from sb3_worldvln.envs.mavlink.transport import open_connection, read_messages, setup_signing, signing_key
 

@@ -35,6 +35,7 @@ from collections.abc import Callable
 from enum import IntEnum
 
 import numpy as np
+
 from sb3_worldvln.envs.mavlink.link import MAVLinkLink, VehicleState
 from sb3_worldvln.envs.mavlink.safety import SafetyConfig, TargetGuard
 

@@ -42,6 +42,8 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
+from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices
+
 from sb3_worldvln.envs.mavlink.camera import CameraError, OpenCVCamera
 from sb3_worldvln.envs.mavlink.flight_log import FlightLog
 from sb3_worldvln.envs.mavlink.geometry import (
@@ -55,7 +57,6 @@ from sb3_worldvln.envs.mavlink.link import LinkConfig, MAVLinkLink
 from sb3_worldvln.envs.mavlink.safety import SafetyConfig, clamp_segment
 from sb3_worldvln.envs.mavlink.supervisor import SafetySupervisor
 from sb3_worldvln.envs.text import tokenize
-from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices
 
 GoAhead = Callable[[int, str], bool]
 

@@ -35,6 +35,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
+
 from sb3_worldvln.envs.mavlink import modes
 from sb3_worldvln.envs.mavlink.transport import (
     bound_port,
@@ -314,8 +315,8 @@ class SimVehicle:
                     self._last["reject_text"] = now
                     self._text(mavlink.MAV_SEVERITY_WARNING, "Rejected unsigned or badly signed packet")
             return
-        if msg.get_srcSystem() == self.config.system_id:
-            return
+        if msg.get_srcSystem() == self.config.system_id and msg.get_srcComponent() == 1:
+            return  # our own echo; a companion may share our system id (MAVSDK's does) on another component
         if kind == "COMMAND_LONG":
             p = [msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6, msg.param7]
             self._command(msg, msg.command, p, msg.target_system)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import socket
 
 import pytest
+
 from sb3_worldvln.envs.mavlink.link import LinkConfig, MAVLinkLink
 from sb3_worldvln.envs.mavlink.vehicle_sim import SimVehicle, SimVehicleConfig
 

@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+
 from sb3_worldvln.envs.mavlink.geometry import (
     chain_waypoints,
     enu_to_ned,

@@ -5,6 +5,7 @@ import time
 import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
+
 from sb3_worldvln.envs.mavlink.link import CommandError, LinkConfig, MAVLinkLink
 from sb3_worldvln.envs.mavlink.transport import (
     MAVLinkURIError,

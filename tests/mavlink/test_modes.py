@@ -1,6 +1,7 @@
 """Mode numbers against PX4's px4_custom_mode.h and ArduCopter's mode table."""
 
 import pytest
+
 from sb3_worldvln.envs.mavlink import modes
 
 

@@ -4,6 +4,7 @@ import math
 
 import numpy as np
 import pytest
+
 from sb3_worldvln.envs.mavlink.geometry import chain_waypoints, enu_to_ned, ned_to_enu, scale_actions
 from sb3_worldvln.envs.mavlink.safety import Geofence, SafetyConfig, TargetGuard, clamp_segment
 

@@ -5,6 +5,7 @@ import signal
 import time
 
 import numpy as np
+
 from sb3_worldvln.envs.mavlink.safety import SafetyConfig
 from sb3_worldvln.envs.mavlink.supervisor import Level, SafetySupervisor
 

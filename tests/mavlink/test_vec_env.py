@@ -6,6 +6,7 @@ import time
 import cv2
 import numpy as np
 import pytest
+
 from sb3_worldvln.envs.mavlink.camera import CameraError, OpenCVCamera, SimulatedCamera
 from sb3_worldvln.envs.mavlink.safety import Geofence, SafetyConfig
 from sb3_worldvln.envs.mavlink.vec_env import MAVLinkEnvConfig, MAVLinkVecEnv, OperatorRequired, VehicleParked

@@ -5,6 +5,7 @@ import time
 import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
+
 from sb3_worldvln.envs.mavlink import modes
 from sb3_worldvln.envs.mavlink.transport import open_connection, read_messages
 from sb3_worldvln.envs.mavlink.vehicle_sim import SimVehicle, SimVehicleConfig
