@@ -14,6 +14,7 @@ import json
 import time
 
 import numpy as np
+
 from sb3_worldvln.envs.mavlink.link import LinkConfig, MAVLinkLink
 from sb3_worldvln.envs.mavlink.safety import SafetyConfig
 from sb3_worldvln.envs.mavlink.supervisor import SafetySupervisor
