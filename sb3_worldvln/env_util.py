@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import gymnasium as gym
-from stable_baselines3.common.env_util import make_vec_env as sb3_make_vec_env
-from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv
 
 from sb3_worldvln.envs import AERIAL_VLN_IDS
+
+if TYPE_CHECKING:
+    from stable_baselines3.common.vec_env import VecEnv
 
 VEC_ENV_KINDS = ("batched", "dummy", "subproc")
 
@@ -40,6 +41,9 @@ def make_vec_env(env_id: str, n_envs: int = 1, seed: int | None = None, vec_env_
         if seed is not None:
             venv.seed(seed)
         return venv
+    from stable_baselines3.common.env_util import make_vec_env as sb3_make_vec_env
+    from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
+
     cls = SubprocVecEnv if vec_env_cls == "subproc" else DummyVecEnv
     return sb3_make_vec_env(
         _make_env, n_envs=n_envs, seed=seed, vec_env_cls=cls,
