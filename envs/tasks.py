@@ -49,6 +49,7 @@ RETREAT_DISTANCE_M = 5.0  # a fixed convention: "retreat from X" means back away
 STANDOFF_M = 2.0  # approach / land / turn goals stop this far from an object's footprint
 PASS_CLEARANCE_M = 2.0
 PASS_BEYOND_M = 4.0
+LANDED_Z_M = 0.3  # Land goals: camera height once landed
 _MAX_ATTEMPTS = 200
 _SUITE_CODE = {"uavflow": 1, "indoor": 2}
 _SPLIT_CODE = {name: i for i, name in enumerate(SPLITS)}
@@ -240,22 +241,33 @@ def _line_facing(start: np.ndarray, end, target) -> np.ndarray:
     return line_path(start[:3], end, start[3], float(wrap_angle(yaw_towards(end, target) - start[3])))
 
 
-def _build_approach(scene, rng) -> _Built:
-    landmark = _pick_landmark(scene, rng)
+def _build_beside(scene, rng, class_id: str, kinds, standoff: float, start_range, z_range,
+                  landing: bool) -> _Built:
+    """Approach and Land: go around the object to its front/back/left/right (as seen from the start),
+    ``standoff`` metres off its footprint, facing it; Land also glides down to the ground."""
+    landmark = _pick_landmark(scene, rng, kinds)
     if landmark is None:
         return None
     lm = scene.landmarks[landmark]
-    radius = lm.radius + STANDOFF_M
-    start = _start_facing(scene, rng, landmark, (radius + 4.5, radius + 10.0), (2.0, 5.0))
+    radius = lm.radius + standoff
+    start = _start_facing(scene, rng, landmark, (radius + start_range[0], radius + start_range[1]), z_range)
     if start is None:
         return None
     side = str(rng.choice(["front", "back", "left", "right"]))
     view = (lm.position[:2] - start[:2]) / np.linalg.norm(lm.position[:2] - start[:2])
     target = lm.position[:2] + radius * _side_direction(view, side)
-    reference = _around_path(lm.position, radius, start, yaw_towards(lm.position, target), start[2])
-    if not _path_clear(scene, reference):
+    z_end = LANDED_Z_M if landing else start[2]
+    reference = _around_path(lm.position, radius, start, yaw_towards(lm.position, target), z_end)
+    # The last metre of a landing is near the ground, where the clearance margin would reject it.
+    if not _path_clear(scene, reference[:-20] if landing else reference):
         return None
-    return [("approach", {"object": lm.name, "side": side})], start, reference, landmark
+    return [(class_id, {"object": lm.name, "side": side})], start, reference, landmark
+
+
+_build_approach = functools.partial(_build_beside, class_id="approach", kinds=None, standoff=STANDOFF_M,
+                                    start_range=(4.5, 10.0), z_range=(2.0, 5.0), landing=False)
+_build_land = functools.partial(_build_beside, class_id="land", kinds=_SMALL_KINDS, standoff=0.75 * STANDOFF_M,
+                                start_range=(3.0, 9.0), z_range=(3.0, 6.0), landing=True)
 
 
 def _build_retreat(scene, rng) -> _Built:
@@ -294,24 +306,6 @@ def _build_pass(scene, rng) -> _Built:
     if not _path_clear(scene, reference):
         return None
     return [("pass", {"object": lm.name, "side": side})], start, reference, landmark
-
-
-def _build_land(scene, rng) -> _Built:
-    landmark = _pick_landmark(scene, rng, _SMALL_KINDS)
-    if landmark is None:
-        return None
-    lm = scene.landmarks[landmark]
-    radius = lm.radius + STANDOFF_M * 0.75
-    start = _start_facing(scene, rng, landmark, (radius + 3.0, radius + 9.0), (3.0, 6.0))
-    if start is None:
-        return None
-    side = str(rng.choice(["front", "back", "left", "right"]))
-    view = (lm.position[:2] - start[:2]) / np.linalg.norm(lm.position[:2] - start[:2])
-    target = lm.position[:2] + radius * _side_direction(view, side)
-    reference = _around_path(lm.position, radius, start, yaw_towards(lm.position, target), 0.3)
-    if not _path_clear(scene, reference[:-20]):
-        return None
-    return [("land", {"object": lm.name, "side": side})], start, reference, landmark
 
 
 def _build_turn(scene, rng) -> _Built:
