@@ -33,6 +33,7 @@ import math
 import numba
 import numpy as np
 from numba import njit, prange
+
 from sb3_worldvln.envs.render_reference import (
     DISC_LIFT,
     FAR,
@@ -354,16 +355,26 @@ def _to_u8(c):
 
 
 @njit(cache=True, fastmath=True)
-def _sphere_in_frustum(a, b, c, radius, focal, px_left, px_right, py_top, py_bottom):
-    """Whether a sphere at camera coordinates (right a, up b, forward c) meets the pyramid of rays
-    through the pixel-plane rectangle [px_left, px_right] x [py_top, py_bottom] (v down)."""
-    if a * focal - px_left * c < -radius * math.sqrt(focal * focal + px_left * px_left):
-        return False
-    if px_right * c - a * focal < -radius * math.sqrt(focal * focal + px_right * px_right):
-        return False
-    if -b * focal - py_top * c < -radius * math.sqrt(focal * focal + py_top * py_top):
-        return False
-    return b * focal + py_bottom * c >= -radius * math.sqrt(focal * focal + py_bottom * py_bottom)
+def _frustum(focal, px_left, px_right, py_top, py_bottom):
+    """Unit inward normals, in camera coordinates (right, up, forward), of the four planes bounding
+    the rays through the pixel-plane rectangle [px_left, px_right] x [py_top, py_bottom] (v down):
+    (4, 3) float64, one plane per row."""
+    planes = np.empty((4, 3))
+    for p, (a, b, c) in enumerate(((focal, 0.0, -px_left), (-focal, 0.0, px_right), (0.0, -focal, -py_top),
+                                   (0.0, focal, py_bottom))):
+        inv = 1.0 / math.sqrt(a * a + b * b + c * c)
+        planes[p, 0] = a * inv
+        planes[p, 1] = b * inv
+        planes[p, 2] = c * inv
+    return planes
+
+
+@njit(cache=True, fastmath=True)
+def _sphere_in_frustum(planes, a, b, c, radius):
+    """Whether a sphere at camera coordinates (a, b, c) with ``radius`` meets the :func:`_frustum`
+    (side planes have no up component, top and bottom planes no right component)."""
+    return (planes[0, 0] * a + planes[0, 2] * c >= -radius and planes[1, 0] * a + planes[1, 2] * c >= -radius
+            and planes[2, 1] * b + planes[2, 2] * c >= -radius and planes[3, 1] * b + planes[3, 2] * c >= -radius)
 
 
 @njit(cache=True, fastmath=True)
@@ -374,6 +385,7 @@ def _cull_camera(
     """Fill ``cam_k`` / ``cam_geo`` with the primitives ``first:last`` this camera can see, nearest
     first, and ``cam_roads`` with the roads ``road_first:road_last`` it can see; returns both counts."""
     ox, oy, oz = cam[0], cam[1], cam[2]
+    planes = _frustum(focal, -half_w, half_w, -half_h, half_h)
     n = np.int64(0)  # not a literal 0: keeps numba from compiling callees for a Literal[int] too
     for k in range(first, last):
         cx, cy, cz, radius = _bounding_sphere(kinds[k], params[k])
@@ -384,7 +396,7 @@ def _cull_camera(
         a = vx * cam[6] + vy * cam[7] + vz * cam[8]
         b = vx * cam[9] + vy * cam[10] + vz * cam[11]
         c = vx * cam[3] + vy * cam[4] + vz * cam[5]
-        if not _sphere_in_frustum(a, b, c, radius, focal, -half_w, half_w, -half_h, half_h):
+        if not _sphere_in_frustum(planes, a, b, c, radius):
             continue
         # insertion sort by nearest distance (tens of primitives: cheaper than argsort + gather)
         i = n
@@ -456,8 +468,8 @@ def _render_tile(
 
     The camera's primitives ``cam_k[:cam_n]`` / ``cam_geo[:cam_n]`` (nearest first) are culled
     against the tile's frustum first; roads are ``cam_roads[:n_roads]``. The per-pixel code is
-    written out here, not called, so that it is compiled into the pixel loop (numba's own inlining
-    made the kernel several times slower to compile).
+    written out here rather than called: LLVM does not inline a numba call with this many (array)
+    arguments, and numba's own ``inline="always"`` version measured 1.5-2x slower.
     """
     height, width = out.shape[0], out.shape[1]
     half_w = 0.5 * width
@@ -466,15 +478,12 @@ def _render_tile(
     j1 = min(j0 + TILE, width)
     local = np.empty(max(cam_n, 1), np.int32)
     n_local = np.int64(0)
+    planes = _frustum(focal, j0 - half_w, j1 - half_w, i0 - half_h, i1 - half_h)
     for m in range(cam_n):
-        if _sphere_in_frustum(cam_geo[m, 0], cam_geo[m, 1], cam_geo[m, 2], cam_geo[m, 3], focal, j0 - half_w,
-                              j1 - half_w, i0 - half_h, i1 - half_h):
+        if _sphere_in_frustum(planes, cam_geo[m, 0], cam_geo[m, 1], cam_geo[m, 2], cam_geo[m, 3]):
             local[n_local] = m
             n_local += 1
     ox, oy, oz = cam[0], cam[1], cam[2]
-    fog_start = scalars[s, 2]
-    fog_end = scalars[s, 3]
-    ambient = scalars[s, 4]
     for i in range(i0, i1):
         py = i + 0.5 - half_h
         for j in range(j0, j1):
@@ -486,6 +495,9 @@ def _render_tile(
             dx /= norm
             dy /= norm
             dz /= norm
+            fog_start = scalars[s, 2]
+            fog_end = scalars[s, 3]
+            ambient = scalars[s, 4]
             # nearest hit: the ground first, then primitives until none can be nearer
             best_t = FAR
             best_k = GROUND

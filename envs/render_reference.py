@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+
 from sb3_worldvln.envs.scene import PRIM_BOX, PRIM_CYLINDER, PRIM_DISC, PRIM_SPHERE, Scene, SceneBatch
 
 # Image-model constants, shared with the numba kernel (see the render module docstring).
@@ -269,7 +270,8 @@ def _shade_numpy(batch: SceneBatch, s: int, o: np.ndarray, d: np.ndarray) -> np.
     best_t = np.where(ground, tg, best_t)
     hit |= ground
     # shading, fog, sky
-    lam = np.maximum(normal @ batch.light_dir[s].astype(np.float64), 0.0)
+    # an explicit sum, not a matmul: BLAS threads would compete with the renderer's own threads
+    lam = np.maximum((normal * batch.light_dir[s].astype(np.float64)).sum(axis=1), 0.0)
     colour = albedo * (ambient + (1.0 - ambient) * lam)[:, None]
     fog = np.clip((best_t - fog_start) / (fog_end - fog_start), 0.0, 1.0)[:, None]
     colour = colour + (batch.fog_colour[s].astype(np.float64) - colour) * fog

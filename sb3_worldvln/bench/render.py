@@ -24,8 +24,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--batches", default="1,16,64", help="comma-separated batch sizes (%(default)s)")
     parser.add_argument("--backend", default="numba", choices=("numba", "cuda"), help="renderer under test")
     parser.add_argument("--seed", type=int, default=0, help="scene and pose seed (%(default)s)")
-    parser.add_argument("--min-time", type=float, default=0.5, help="seconds per timed repeat (%(default)s)")
-    parser.add_argument("--repeats", type=int, default=3, help="timed repeats, best kept (%(default)s)")
+    parser.add_argument("--min-time", type=float, default=0.3, help="seconds per timed repeat (%(default)s)")
+    parser.add_argument("--repeats", type=int, default=5, help="timed repeats, best kept (%(default)s)")
     parser.add_argument("--no-reference", action="store_true", help="skip the (slow) numpy reference")
 
 
