@@ -260,6 +260,17 @@ class WorldVLNPolicy(ActorCriticPolicy):
         reference.requires_grad_(False)
         return reference
 
+    def freeze_world_model_blocks(self, n: int) -> None:
+        """Stop training the first ``n`` world-model transformer blocks (GRPO's ``freeze_blocks``).
+
+        The optimizer keeps them but skips them: frozen parameters never get a gradient.
+        """
+        blocks = self.world_model.blocks
+        if not (isinstance(n, int) and 0 <= n <= len(blocks)):
+            raise ValueError(f"n={n!r} is out of range; valid: an integer in [0, {len(blocks)}] (wm_layers)")
+        for block in blocks[:n]:
+            block.requires_grad_(False)
+
     @property
     def world_model(self):
         return self.extractor.world_model

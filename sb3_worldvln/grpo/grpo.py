@@ -33,6 +33,8 @@ LAZY_POLICIES = {"WorldVLNPolicy": "sb3_worldvln.policy.WorldVLNPolicy"}
 MAX_EPISODE_ID = 2**31 - 1
 # Per-step distance to the goal in metres: the simulator's key, then a generic one.
 DISTANCE_KEYS = ("distance_to_goal", "goal_distance")
+# Buffer key of the sampled latent tokens in latent mode.
+LATENT_KEY = "latent_tokens"
 
 
 class GRPO(OnPolicyAlgorithm):
@@ -61,10 +63,18 @@ class GRPO(OnPolicyAlgorithm):
     ``num_timesteps`` counts every step of every sub-env, masked steps included (they cost
     simulation; ``rollout/masked_fraction`` says how many).
 
-    Latent mode: a policy with ``sample_segment(obs) -> (actions, log_prob, extras)`` and
-    ``evaluate_segment(obs, actions, extras) -> (log_prob, entropy)`` is sampled and evaluated
-    through them; ``extras`` (e.g. sampled latent tokens, (N, ...) tensors) are stored per segment
-    and handed back at evaluation, and log_prob is the joint log-probability of latents and actions.
+    Latent mode (the :class:`~sb3_worldvln.policy.WorldVLNPolicy` segment API): a policy with
+    ``sample_segment(obs)`` and ``evaluate_segment(obs, actions, latent_tokens)`` is sampled and
+    evaluated through them. ``sample_segment`` returns an object with ``actions`` (N, ...),
+    ``log_prob`` (N,) and ``latent_tokens`` (N, ...) (the sampled latent the actions were decoded
+    from); the tokens are stored per segment and handed back to ``evaluate_segment``, which returns
+    an object with ``log_prob`` (N,) and ``entropy`` (N,) or None. ``log_prob`` is the joint
+    log-probability of the latent tokens and the actions (of the actions alone for a policy that does
+    not sample its latent, which then ignores the tokens). Other policies go through SB3's
+    ``forward`` / ``evaluate_actions``.
+
+    The reference is made by the policy's ``make_reference()`` where it has one, else a frozen deep
+    copy.
 
     :param policy: the policy model (``"WorldVLNPolicy"``, ``"MultiInputPolicy"``, ``"MlpPolicy"`` or
         a class).
@@ -251,7 +261,7 @@ class GRPO(OnPolicyAlgorithm):
         )
         self.policy = self.policy.to(self.device)
         self._freeze_blocks()
-        self.ref_policy = _frozen_copy(self.policy)
+        self.ref_policy = _reference_of(self.policy)
         self.clip_range = FloatSchedule(self.clip_range)
         self._rng = np.random.default_rng(self.seed)
         self._latent_mode = callable(getattr(self.policy, "sample_segment", None)) and callable(
@@ -407,9 +417,12 @@ class GRPO(OnPolicyAlgorithm):
         return obs, [dict(info) for info in env.unwrapped.reset_infos]
 
     def _sample(self, obs: TensorObs) -> tuple[th.Tensor, th.Tensor, dict[str, th.Tensor]]:
-        """Sample segments: (N, action_dim) actions, (N,) log-probabilities, extras."""
+        """Sample segments: (N, action_dim) actions, (N,) log-probabilities and the per-segment
+        tensors to store (``{"latent_tokens": (N, ...)}`` in latent mode, else empty)."""
         if self._latent_mode:
-            actions, log_prob, extras = self.policy.sample_segment(obs)  # type: ignore[operator]
+            sample = self.policy.sample_segment(obs)  # type: ignore[operator]
+            actions, log_prob = sample.actions, sample.log_prob
+            extras = {LATENT_KEY: sample.latent_tokens}
         else:
             actions, _, log_prob = self.policy(obs)
             extras = {}
@@ -420,7 +433,8 @@ class GRPO(OnPolicyAlgorithm):
     ) -> tuple[th.Tensor, th.Tensor | None]:
         """Segment log-probability (N,) and entropy (N,) or None of given segments under ``policy``."""
         if self._latent_mode:
-            return policy.evaluate_segment(obs, actions, extras)  # type: ignore[operator]
+            evaluation = policy.evaluate_segment(obs, actions, extras[LATENT_KEY])  # type: ignore[operator]
+            return evaluation.log_prob, evaluation.entropy
         _, log_prob, entropy = policy.evaluate_actions(obs, actions)  # type: ignore[operator]
         return log_prob, entropy
 
@@ -534,8 +548,12 @@ class GRPO(OnPolicyAlgorithm):
         )
 
 
-def _frozen_copy(policy: BasePolicy) -> BasePolicy:
-    """A deep copy of ``policy`` without gradients or optimizer, in eval mode: the reference."""
+def _reference_of(policy: BasePolicy) -> BasePolicy:
+    """The frozen reference: ``policy.make_reference()`` where the policy knows how to copy itself,
+    else a deep copy without gradients or optimizer, in eval mode."""
+    make_reference = getattr(policy, "make_reference", None)
+    if callable(make_reference):
+        return make_reference()
     reference = copy.deepcopy(policy)
     reference.optimizer = None  # type: ignore[assignment]
     reference.requires_grad_(False)

@@ -1,5 +1,6 @@
 import copy
 import importlib.util
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -214,20 +215,22 @@ class LatentPolicy(MultiInputActorCriticPolicy):
         actions = dist.get_actions(deterministic=deterministic)
         latent = self._latent(actions.shape[0])
         tokens = latent.sample()
-        return actions, dist.log_prob(actions) + latent.log_prob(tokens), {"tokens": tokens}
+        return SimpleNamespace(
+            actions=actions, log_prob=dist.log_prob(actions) + latent.log_prob(tokens), latent_tokens=tokens
+        )
 
-    def evaluate_segment(self, obs, actions, extras):
+    def evaluate_segment(self, obs, actions, latent_tokens):
         dist = self.get_distribution(obs)
         latent = self._latent(actions.shape[0])
-        return dist.log_prob(actions) + latent.log_prob(extras["tokens"]), dist.entropy()
+        return SimpleNamespace(log_prob=dist.log_prob(actions) + latent.log_prob(latent_tokens), entropy=dist.entropy())
 
 
-def test_latent_mode_stores_extras_and_evaluates_segments():
+def test_latent_mode_stores_latent_tokens_and_evaluates_segments():
     model = GRPO(LatentPolicy, make_vec_env(8), **SMALL)
     assert model._latent_mode
     _collect(model)
     buf = model.rollout_buffer
-    tokens = buf.extras["tokens"]
+    tokens = buf.extras["latent_tokens"]
     assert tokens.shape == buf.valid.shape and tokens.dtype == np.int64
     assert len(np.unique(tokens[buf.valid])) > 1
     batch = next(buf.get(None))
