@@ -16,6 +16,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "bench": ("sb3_worldvln.bench", "benchmarks: render, env, policy throughput"),
     "fly": ("sb3_worldvln.fly", "fly a policy on a real or simulated (--dry-run) vehicle over MAVLink"),
     "sim-vehicle": ("sb3_worldvln.envs.mavlink.sim_cli", "run a simulated PX4/ArduPilot MAVLink vehicle"),
+    "eval": ("sb3_worldvln.eval_cli", "evaluate a model or baseline on a split: paper tables, JSON, markdown"),
 }
 
 

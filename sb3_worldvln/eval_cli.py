@@ -1,0 +1,209 @@
+"""``sb3-worldvln eval``: a trained model or a baseline on a fixed split, over seeds, as paper tables.
+
+    sb3-worldvln eval --model runs/model.zip --suite uavflow --split test --instructions fixed \\
+        --episodes 100 --seeds 0 1 2 --json results.json --markdown results.md
+
+``--model`` is an SB3 zip saved by GRPO or PPO (stage-1 SFT checkpoints are PPO zips), or one of the
+baselines ``oracle``, ``hover``, ``random``. The env is configured from the model's spaces (frame size,
+context frames, K, instruction length, vocabulary), so a model trained at 32x32 is evaluated at 32x32.
+
+Seeds: each seed sets Python's, NumPy's and torch's RNGs (and the random baseline's). Episodes are exact
+resets of fixed ids, so a deterministic policy scores the same under every seed; ``--stochastic``
+samples the model's actions, and then the seeds measure the policy's spread. The JSON's top level is the
+mean over seeds (``sr``, ``sr_1m``, ``ne``, ``ndtw`` and ``classes``: class -> ``n``, ``sr``, ``sr_1m``,
+``ne``, ``ndtw``), ``std`` the standard deviation over seeds, ``per_seed`` the summaries of each seed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import zipfile
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from sb3_worldvln import evaluation as ev
+from sb3_worldvln.io import atomic_write_text
+
+SUITES = ("uavflow", "indoor")
+SPLITS = ("val", "test")
+METRICS = ("sr", "sr_1m", "ne", "ndtw", "sdtw")
+CLASS_METRICS = ("sr", "sr_1m", "ne", "ndtw")
+# Env config fields a user may set for a baseline; for a model they come from its spaces.
+ENV_FLAGS = ("height", "width", "context_frames", "segment_len", "max_segments")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--model", required=True,
+                        help="path of an SB3 zip (GRPO, PPO or stage-1 SFT), or a baseline: "
+                             f"{', '.join(ev.BASELINES)}")
+    parser.add_argument("--suite", default="uavflow", help=f"task suite: {' or '.join(SUITES)} (default: uavflow)")
+    parser.add_argument("--split", default="test", help=f"episode split: {' or '.join(SPLITS)} (default: test)")
+    parser.add_argument("--instructions", default="fixed",
+                        help="instruction style: fixed, open, or a YAML/JSON template file (default: fixed)")
+    parser.add_argument("--episodes", type=int, default=None,
+                        help="first N episodes of the split in class-balanced order (default: all)")
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0], help="seeds (default: 0)")
+    parser.add_argument("--stochastic", action="store_true", help="sample the model's actions (default: mode)")
+    parser.add_argument("--n-envs", type=int, default=16, help="episodes simulated side by side (default: 16)")
+    parser.add_argument("--device", default="cpu", help="torch device of the model (default: cpu)")
+    parser.add_argument("--json", default=None, metavar="OUT", help="write the results as JSON")
+    parser.add_argument("--markdown", default=None, metavar="OUT.md", help="write the tables as markdown")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    for name in ENV_FLAGS:
+        parser.add_argument(f"--{name.replace('_', '-')}", type=int, default=None,
+                            help="env config for a baseline (a model's spaces fix it)")
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        _check_args(args)
+        model = None if args.model in ev.BASELINES else load_model(args.model, args.device)
+        env_config = _env_config(args, model)
+    except (ValueError, FileNotFoundError) as err:
+        print(f"sb3-worldvln eval: error: {err}")
+        return 2
+    name = args.model if model is None else os.path.splitext(os.path.basename(args.model))[0]
+    results = []
+    for seed in args.seeds:
+        policy = _policy(args, model, seed)
+        result = ev.evaluate(policy, args.suite, args.split, args.instructions, episodes=args.episodes,
+                             n_envs=args.n_envs, progress=not args.no_progress, name=f"{name} s{seed}",
+                             **env_config)
+        results.append(result.summary())
+    report = combine(results, name, args.seeds)
+    report.update(model=args.model, stochastic=bool(args.stochastic), env_config=env_config)
+    text = format_report(report)
+    print("\n" + text)
+    if args.json:
+        atomic_write_text(args.json, json.dumps(report, indent=2) + "\n")
+    if args.markdown:
+        atomic_write_text(args.markdown, text + "\n")
+    return 0
+
+
+def _check_args(args: argparse.Namespace) -> None:
+    if args.suite not in SUITES:
+        raise ValueError(f"--suite {args.suite!r} is not valid; choose one of {SUITES}")
+    if args.split not in SPLITS:
+        raise ValueError(f"--split {args.split!r} is not valid; choose one of {SPLITS}")
+    if args.instructions not in ("fixed", "open") and not os.path.isfile(args.instructions):
+        raise ValueError(f"--instructions {args.instructions!r} is neither fixed, open nor an existing file")
+    if args.episodes is not None and args.episodes < 1:
+        raise ValueError(f"--episodes {args.episodes} must be >= 1")
+    if args.n_envs < 1:
+        raise ValueError(f"--n-envs {args.n_envs} must be >= 1")
+    if len(set(args.seeds)) != len(args.seeds):
+        raise ValueError(f"--seeds {args.seeds} repeats a seed")
+
+
+# ------------------------------------------------------------------------------------------ models
+
+
+def load_model(path: str, device: str = "cpu"):
+    """Load an SB3 zip saved by GRPO or PPO (a stage-1 SFT checkpoint is a PPO zip).
+
+    GRPO zips hold a ``ref_policy`` and are tried with ``GRPO.load`` first; everything else with
+    ``PPO.load`` first. :raises ValueError: naming why each algorithm could not read it.
+    """
+    from stable_baselines3 import PPO
+
+    from sb3_worldvln.grpo import GRPO
+
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"--model {path!r}: no such file (or a baseline: {', '.join(ev.BASELINES)})")
+    if not zipfile.is_zipfile(path):
+        raise ValueError(f"--model {path!r} is not an SB3 zip (saved by model.save)")
+    with zipfile.ZipFile(path) as archive:
+        names = set(archive.namelist())
+    candidates = (GRPO, PPO) if "ref_policy.pth" in names else (PPO, GRPO)
+    errors = []
+    for algo in candidates:
+        try:
+            return algo.load(path, device=device)
+        except Exception as err:  # noqa: BLE001 - any failure means "not this algorithm"; all are reported
+            errors.append(f"{algo.__name__}.load: {type(err).__name__}: {err}")
+    raise ValueError(f"--model {path!r} could not be loaded as GRPO or PPO:\n  " + "\n  ".join(errors))
+
+
+def model_env_config(model) -> dict[str, int]:
+    """Env config fields implied by a model's spaces: frames (T, H, W, 3) -> height, width,
+    context_frames = T - 1; instruction (L,) -> instruction_len, vocab_size; action (K, A) -> segment_len.
+
+    :raises ValueError: if the model was not trained on the simulator's spaces.
+    """
+    obs_space, action_space = model.observation_space, model.action_space
+    spaces_ = getattr(obs_space, "spaces", None)
+    if not spaces_ or "frames" not in spaces_ or "instruction" not in spaces_:
+        raise ValueError(f"the model's observation space is not the simulator's Dict(frames, instruction, state): "
+                         f"{obs_space}")
+    frames, instruction = spaces_["frames"].shape, spaces_["instruction"]
+    if len(frames) != 4 or len(action_space.shape) != 2 or action_space.shape[1] != 4:
+        raise ValueError(f"the model's spaces are not the simulator's (frames (T, H, W, 3), action (K, 4)): "
+                         f"{obs_space}, {action_space}")
+    return dict(height=int(frames[1]), width=int(frames[2]), context_frames=int(frames[0]) - 1,
+                instruction_len=int(instruction.shape[0]), vocab_size=int(np.max(instruction.high)) + 1,
+                segment_len=int(action_space.shape[0]))
+
+
+def _env_config(args: argparse.Namespace, model) -> dict[str, int]:
+    given = {name: getattr(args, name) for name in ENV_FLAGS if getattr(args, name) is not None}
+    if model is None:
+        return given
+    derived = model_env_config(model)
+    for key, value in given.items():
+        if key in derived and derived[key] != value:
+            flag = "--" + key.replace("_", "-")
+            raise ValueError(f"{flag} {value} contradicts the model, trained with {key}={derived[key]}")
+    return {**given, **derived}
+
+
+def _policy(args: argparse.Namespace, model, seed: int) -> ev.Policy:
+    from stable_baselines3.common.utils import set_random_seed
+
+    set_random_seed(seed)
+    if model is None:
+        baseline = ev.BASELINES[args.model]
+        return baseline(seed) if baseline is ev.RandomPolicy else baseline()
+    return ev.SB3Policy(model, deterministic=not args.stochastic)
+
+
+# ------------------------------------------------------------------------------------ aggregation
+
+
+def combine(summaries: Sequence[dict], name: str, seeds: Sequence[int]) -> dict[str, Any]:
+    """Mean over seeds of :meth:`EvalResult.summary` dicts (same suite, split and episodes), with the
+    standard deviation over seeds (``std``, population, 0 for one seed) and the per-seed summaries."""
+    first = summaries[0]
+    report: dict[str, Any] = {key: first[key] for key in ("suite", "split", "instructions", "episodes")}
+    report["policy"] = name
+    report["seeds"] = list(seeds)
+    for key in METRICS:
+        report[key] = float(np.mean([s[key] for s in summaries]))
+    report["std"] = {key: float(np.std([s[key] for s in summaries])) for key in METRICS}
+    report["classes"] = {
+        group: {"n": stats["n"], **{key: float(np.mean([s["classes"][group][key] for s in summaries]))
+                                    for key in CLASS_METRICS}}
+        for group, stats in first["classes"].items()
+    }
+    report["per_seed"] = [dict(s, seed=seed) for s, seed in zip(summaries, seeds)]
+    return report
+
+
+def format_report(report: dict[str, Any]) -> str:
+    """The paper-style tables (one row per seed, then the mean) and the overall metrics with spread."""
+    rows = [*report["per_seed"], report] if len(report["per_seed"]) > 1 else [report]
+    title = f"{report['policy']} on {report['suite']}/{report['split']}, {report['instructions']} instructions"
+    lines = [f"## {title}, {report['episodes']} episodes, seeds {report['seeds']}", "", "SR % per class:", "",
+             ev.format_table(rows, "sr"), ""]
+    if report["suite"] == "indoor":
+        lines += ["NDTW per difficulty:", "", ev.format_table(rows, "ndtw"), ""]
+    lines += [ev.format_overview(rows), ""]
+    std = report["std"]
+    lines.append(f"mean +- std over {len(report['seeds'])} seed(s): SR {report['sr']:.1f} +- {std['sr']:.1f} %, "
+                 f"SR@1m {report['sr_1m']:.1f} +- {std['sr_1m']:.1f} %, NE {report['ne']:.2f} +- {std['ne']:.2f} m, "
+                 f"nDTW {report['ndtw']:.3f} +- {std['ndtw']:.3f}")
+    return "\n".join(lines)

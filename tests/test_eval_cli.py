@@ -1,0 +1,114 @@
+"""``sb3-worldvln eval``: baselines and saved GRPO / PPO models through the CLI, JSON contents, errors."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from sb3_worldvln.cli import main
+from sb3_worldvln.eval_cli import load_model
+
+# The tiny preset's smallest env: 32x32 frames, 1 + 4 context frames, K = 4.
+ENV = dict(height=32, width=32, context_frames=4, segment_len=4, max_segments=2)
+KEYS = {"suite", "split", "instructions", "episodes", "sr", "sr_1m", "ne", "ndtw", "classes", "per_seed"}
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    # The machine is shared; one intra-op thread avoids oversubscription stalls.
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def _eval(tmp_path, *argv: str) -> tuple[int, dict | None]:
+    out = tmp_path / "out.json"
+    rc = main(["eval", *argv, "--json", str(out), "--no-progress"])
+    return rc, (json.loads(out.read_text()) if out.exists() else None)
+
+
+def test_baselines_write_the_json_keys(tmp_path):
+    rc, hover = _eval(tmp_path, "--model", "hover", "--suite", "uavflow", "--split", "val", "--episodes", "10",
+                      "--height", "24", "--width", "24")
+    assert rc == 0 and set(hover) >= KEYS
+    assert (hover["suite"], hover["split"], hover["instructions"], hover["episodes"]) == ("uavflow", "val", "fixed", 10)
+    assert hover["sr"] == 0.0 and hover["seeds"] == [0]
+    assert sum(c["n"] for c in hover["classes"].values()) == 10
+    for stats in hover["classes"].values():
+        assert set(stats) >= {"n", "sr", "ne", "ndtw"}
+
+    md = tmp_path / "oracle.md"
+    rc, oracle = _eval(tmp_path, "--model", "oracle", "--suite", "indoor", "--split", "test", "--episodes", "3",
+                       "--height", "24", "--width", "24", "--markdown", str(md))
+    assert rc == 0 and oracle["sr"] == 100.0 and set(oracle["classes"]) == {"easy", "medium", "hard"}
+    text = md.read_text()
+    assert "NDTW per difficulty" in text and "| oracle | fixed | 100.0 | 100.0 | 100.0 | 100.0 |" in text
+
+
+def test_random_seeds_report_mean_and_spread(tmp_path):
+    rc, report = _eval(tmp_path, "--model", "random", "--split", "val", "--episodes", "4", "--seeds", "0", "1", "2",
+                       "--height", "24", "--width", "24", "--n-envs", "4")
+    assert rc == 0 and [s["seed"] for s in report["per_seed"]] == [0, 1, 2]
+    ne = [s["ne"] for s in report["per_seed"]]
+    assert len(set(ne)) == 3, "different seeds must drive the random baseline differently"
+    assert report["ne"] == pytest.approx(np.mean(ne)) and report["std"]["ne"] == pytest.approx(np.std(ne))
+    group = next(iter(report["classes"]))
+    per_seed = [s["classes"][group]["ne"] for s in report["per_seed"]]
+    assert report["classes"][group]["ne"] == pytest.approx(np.mean(per_seed))
+    rc, again = _eval(tmp_path, "--model", "random", "--split", "val", "--episodes", "4", "--seeds", "1",
+                      "--height", "24", "--width", "24", "--n-envs", "4")
+    assert again["ne"] == pytest.approx(ne[1]), "a seed must reproduce its result"
+
+
+@pytest.fixture(scope="module")
+def saved_models(tmp_path_factory):
+    from stable_baselines3 import PPO
+
+    from sb3_worldvln.envs.vec_env import AerialVLNVecEnv
+    from sb3_worldvln.grpo import GRPO
+    from sb3_worldvln.policy import WorldVLNPolicy
+
+    folder = tmp_path_factory.mktemp("models")
+    env = AerialVLNVecEnv(4, **ENV)
+    ppo = PPO(WorldVLNPolicy, env, n_steps=2, batch_size=8, n_epochs=1, policy_kwargs={"preset": "tiny"}, seed=0)
+    ppo.learn(8)
+    ppo.save(folder / "ppo")
+    grpo = GRPO("WorldVLNPolicy", env, n_steps=2, batch_size=8, n_epochs=1, policy_kwargs={"preset": "tiny"}, seed=0)
+    grpo.learn(8)
+    grpo.save(folder / "grpo")
+    return {"ppo": str(folder / "ppo.zip"), "grpo": str(folder / "grpo.zip")}
+
+
+@pytest.mark.parametrize("algo", ["ppo", "grpo"])
+def test_saved_model_is_evaluated_in_its_own_env_config(tmp_path, saved_models, algo):
+    assert type(load_model(saved_models[algo])).__name__ == algo.upper()
+    rc, report = _eval(tmp_path, "--model", saved_models[algo], "--split", "val", "--episodes", "3",
+                       "--seeds", "0", "1", "--n-envs", "3")
+    assert rc == 0 and set(report) >= KEYS and report["episodes"] == 3
+    expected = dict(height=32, width=32, context_frames=4, segment_len=4, instruction_len=48, vocab_size=4096)
+    assert report["env_config"] == expected
+    assert report["policy"] == algo and not report["stochastic"]
+    # Deterministic actions on exact episodes: every seed scores the same.
+    assert report["per_seed"][0]["ne"] == pytest.approx(report["per_seed"][1]["ne"]) and report["std"]["ne"] == 0
+
+
+def test_errors_name_the_bad_argument(tmp_path, saved_models, capsys):
+    assert main(["eval", "--model", "hover", "--suite", "mars"]) == 2
+    assert "--suite 'mars'" in capsys.readouterr().out
+    assert main(["eval", "--model", str(tmp_path / "missing.zip")]) == 2
+    assert "no such file" in capsys.readouterr().out
+    junk = tmp_path / "junk.zip"
+    junk.write_text("not a zip")
+    assert main(["eval", "--model", str(junk)]) == 2
+    assert "not an SB3 zip" in capsys.readouterr().out
+    assert main(["eval", "--model", saved_models["ppo"], "--height", "64"]) == 2
+    assert "contradicts the model" in capsys.readouterr().out
+    assert main(["eval", "--model", "hover", "--split", "train"]) == 2
+    with pytest.raises(ValueError, match="could not be loaded as GRPO or PPO"):
+        import zipfile
+
+        with zipfile.ZipFile(tmp_path / "empty.zip", "w") as archive:
+            archive.writestr("data", "{}")
+        load_model(str(tmp_path / "empty.zip"))
