@@ -1,0 +1,134 @@
+"""Demonstrations in memory, and the frozen tokenizer's tokens cached per latent frame.
+
+The tokenizer is causal and groups frames independently (the first frame alone, then every
+``temporal_downsample`` frames), so the tokens of a segment's observation + target frames are a
+selection of the tokens of its episode's video: each video is encoded once after tokenizer
+pretraining, and the world-model / decoder loop only gathers token ids (no image encoder).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+
+import numpy as np
+import torch
+
+from sb3_worldvln.model.tokenizer import VideoTokenizer
+from sb3_worldvln.sft.demos import MANIFEST
+
+
+class DemoData:
+    """All shards of a demonstration folder, concatenated (frames uint8 in memory).
+
+    :param path: folder written by :func:`~sb3_worldvln.sft.demos.collect_demonstrations`.
+    Attributes: ``frames`` (F, H, W, 3) uint8, ``video_start`` / ``video_len`` (E,), ``episode_ids``
+    (E,), ``categories`` (E,), and per sample ``sample_episode``, ``segment``, ``instruction``,
+    ``state``, ``expert_action`` (see the demos module).
+    """
+
+    def __init__(self, path: str | os.PathLike) -> None:
+        with open(os.path.join(path, MANIFEST)) as f:
+            self.manifest = json.load(f)
+        if not self.manifest["shards"]:
+            raise ValueError(f"{path} holds no finished shard; run collect_demonstrations first")
+        self.env_config = dict(self.manifest["env_config"])
+        self.segment_len = int(self.env_config["segment_len"])
+        self.context_frames = int(self.env_config["context_frames"])
+        parts: dict[str, list[np.ndarray]] = {}
+        frame_offset = episode_offset = 0
+        for shard in self.manifest["shards"]:
+            with np.load(os.path.join(path, shard["file"])) as d:
+                arrays = {k: d[k] for k in d.files}
+            arrays["video_start"] = arrays["video_start"] + frame_offset
+            arrays["sample_episode"] = arrays["sample_episode"] + episode_offset
+            frame_offset += len(arrays["frames"])
+            episode_offset += len(arrays["episode_ids"])
+            for key, value in arrays.items():
+                parts.setdefault(key, []).append(value)
+        for key, value in parts.items():
+            setattr(self, key, np.concatenate(value))
+        self.video_len = np.diff(np.append(self.video_start, len(self.frames)))
+
+    def __len__(self) -> int:
+        return len(self.segment)
+
+    def segment_frames(self, index: np.ndarray) -> np.ndarray:
+        """(B, K + 1, H, W, 3) uint8: the frame before each sample's segment, then its K frames (the
+        teacher's input and the tokenizer's training clips)."""
+        k = self.segment_len
+        start = self.video_start[self.sample_episode[index]] + self.segment[index] * k
+        return self.frames[start[:, None] + np.arange(k + 1)]
+
+
+class TokenCache:
+    """Token ids of every latent frame of every demonstration video, per quantisation scale.
+
+    :param tokens: per scale (N_lat, rows_s, cols_s) int64; rows of episode e start at ``latent_start[e]``.
+    :param sample_latents: (N, T_lat) int64 rows of each sample's latent frames: first frame, the
+        observation's recent frames (padding = the first frame's latent, as the causal tokenizer
+        encodes a group of repeated first frames), then the segment's target latent frames. This is
+        what :meth:`WorldVLNExtractor.clip_tokens` gives for the observation frames followed by the
+        segment's K frames.
+    """
+
+    def __init__(self, tokens: list[np.ndarray], latent_start: np.ndarray, sample_latents: np.ndarray) -> None:
+        self.tokens = [torch.as_tensor(t, dtype=torch.long) for t in tokens]
+        self.latent_start = latent_start
+        self.sample_latents = torch.as_tensor(sample_latents, dtype=torch.long)
+
+    @classmethod
+    @torch.no_grad()
+    def build(cls, tokenizer: VideoTokenizer, data: DemoData, progress: bool = False) -> TokenCache:
+        """Encode every video of ``data`` once with the (frozen) ``tokenizer``."""
+        from tqdm.auto import tqdm
+
+        r = tokenizer.config.temporal_downsample
+        per_scale: list[list[np.ndarray]] = [[] for _ in tokenizer.config.scale_grids]
+        latent_start, offset = [], 0
+        for e in tqdm(range(len(data.video_start)), desc="cache tokens", unit="video", disable=not progress):
+            start, n = int(data.video_start[e]), int(data.video_len[e])
+            video = torch.from_numpy(data.frames[start : start + n])[None]
+            for s, ids in enumerate(tokenizer.encode(video)):
+                per_scale[s].append(ids[0].numpy())
+            latent_start.append(offset)
+            offset += 1 + (n - 1) // r
+        latent_start = np.asarray(latent_start, np.int64)
+        return cls([np.concatenate(p) for p in per_scale], latent_start,
+                   sample_latent_rows(data, latent_start, r))
+
+    def save(self, path: str | os.PathLike) -> None:
+        import io
+
+        from sb3_worldvln.io import atomic_write_bytes
+
+        buffer = io.BytesIO()
+        arrays = {f"scale_{s}": t.numpy().astype(np.int32) for s, t in enumerate(self.tokens)}
+        np.savez(buffer, latent_start=self.latent_start, sample_latents=self.sample_latents.numpy(), **arrays)
+        atomic_write_bytes(path, buffer.getvalue())
+
+    @classmethod
+    def load(cls, path: str | os.PathLike) -> TokenCache:
+        with np.load(path) as d:
+            n_scales = sum(k.startswith("scale_") for k in d.files)
+            return cls([d[f"scale_{s}"] for s in range(n_scales)], d["latent_start"], d["sample_latents"])
+
+    def batch(self, index: np.ndarray) -> list[torch.Tensor]:
+        """Per scale (B, T_lat, rows, cols) int64 tokens of samples ``index``."""
+        rows = self.sample_latents[torch.as_tensor(index)]
+        return [t[rows] for t in self.tokens]
+
+
+def sample_latent_rows(data: DemoData, latent_start: np.ndarray, r: int) -> np.ndarray:
+    """(N, 1 + (context_frames + K) / r) latent rows per sample (see :class:`TokenCache`)."""
+    k, c = data.segment_len, data.context_frames
+    if k % r or c % r:
+        raise ValueError(f"segment_len={k} and context_frames={c} must be multiples of temporal_downsample={r}")
+    k_lat, c_lat = k // r, c // r
+    base = latent_start[data.sample_episode]
+    first = np.zeros((len(data), 1), np.int64)
+    # Padded history: c_lat copies of the first frame's latent, then the video's group latents 1, 2, ...
+    padded = np.arange(c_lat)[None] + (data.segment * k_lat)[:, None]  # index into the padded history
+    recent = np.where(padded < c_lat, 0, padded - c_lat + 1)
+    target = 1 + (data.segment * k_lat)[:, None] + np.arange(k_lat)[None]
+    return base[:, None] + np.concatenate([first, recent, target], 1)

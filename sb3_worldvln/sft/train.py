@@ -1,0 +1,459 @@
+"""Stage 1 of WorldVLN: supervised pretraining from oracle demonstrations.
+
+Phases, each with a wall-clock budget (a share of ``minutes``) and optionally a step limit:
+
+1. ``tokenizer``: the video tokenizer on demonstration clips (reconstruction + commitment +
+   codebook losses), then frozen.
+2. ``cache``: every demonstration video encoded once (:class:`~sb3_worldvln.sft.data.TokenCache`), so
+   the later phases never run the image encoder.
+3. ``teacher`` (optional, the paper's appendix): a :class:`VideoActionTeacher` on raw frames -> expert
+   actions; then ``align``: the action decoder's embedding regressed onto the teacher's tokens, and
+   the teacher's blocks and head copied into the decoder.
+4. ``main``: L_wm (teacher-forced next-clip token cross-entropy) + L_act (action decoder,
+   HL-Gauss cross-entropy over bins) on the cached tokens. ``decoder_latents`` chooses what the
+   decoder reads: the ground-truth latent of the segment (``"gt"``, the paper), the world model's own
+   prediction as the policy computes it at inference (``"predicted"``: ``predict_clip`` in
+   ``"expected"`` mode from the cached context), or both losses averaged (``"both"``).
+   ``predicted_grad`` lets L_act on the predicted latent train the world model and text encoder too.
+
+The trained modules live in an SB3 ``PPO(WorldVLNPolicy, ...)`` model from the start, so the result
+is a zip that ``PPO.load``, ``GRPO.load`` and ``GRPO(...).set_parameters`` read. Checkpoints
+(``checkpoint.pt``: phase, step, elapsed time, weights, optimizer states) are written atomically every
+``checkpoint_minutes`` and at the end of every phase; ``resume=True`` continues from it.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import resource
+import time
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+import torch
+from torch import nn
+
+from sb3_worldvln.io import atomic_write_bytes, atomic_write_text
+from sb3_worldvln.model.action_decoder import VideoActionTeacher, alignment_loss
+from sb3_worldvln.sft.data import DemoData, TokenCache
+
+PHASES = ("tokenizer", "cache", "teacher", "align", "main")
+DECODER_LATENTS = ("gt", "predicted", "both")
+CHECKPOINT = "checkpoint.pt"
+MODEL_ZIP = "model.zip"
+
+
+@dataclass
+class SFTConfig:
+    """Stage-1 settings.
+
+    :param preset: model preset (``tiny``, ``small``, ``base``); ``model_overrides`` any config field.
+    :param minutes: total wall-clock budget of all phases, minutes (evaluation time excluded).
+    :param tokenizer_share, teacher_share, align_share: shares of ``minutes`` for those phases; the
+        main phase gets the rest (the cache phase runs to completion, its time counts in the main share).
+    :param teacher: run the teacher and alignment phases.
+    :param max_steps: optional step limit per phase name (tests; a phase stops at whichever comes first).
+    :param batch_size: samples per step (tokenizer: clips of K + 1 frames).
+    :param lr, weight_decay, grad_clip: AdamW and gradient norm clipping.
+    :param wm_weight, act_weight: weights of L_wm and L_act in the main phase.
+    :param decoder_latents: ``"gt"``, ``"predicted"`` or ``"both"`` (see module docstring).
+    :param predicted_grad: L_act on predicted latents back-propagates into the world model.
+    :param eval_every_minutes: validation SR every this many minutes of main-phase training (0: never).
+    :param eval_episodes: validation episodes per evaluation (class-balanced prefix of the split).
+    :param final_eval_episodes: episodes of the last evaluation, at the end (0: none).
+    :param checkpoint_minutes: checkpoint period, minutes.
+    :param log_every: steps between tensorboard / progress-bar updates.
+    :param seed: torch and batch sampling seed.
+    """
+
+    preset: str = "small"
+    model_overrides: dict = field(default_factory=dict)
+    minutes: float = 10.0
+    tokenizer_share: float = 0.15
+    teacher_share: float = 0.08
+    align_share: float = 0.04
+    teacher: bool = False
+    max_steps: dict = field(default_factory=dict)
+    batch_size: int = 32
+    lr: float = 5e-4
+    weight_decay: float = 0.01
+    grad_clip: float = 1.0
+    wm_weight: float = 1.0
+    act_weight: float = 1.0
+    decoder_latents: str = "predicted"
+    predicted_grad: bool = True
+    eval_every_minutes: float = 0.0
+    eval_episodes: int = 40
+    final_eval_episodes: int = 0
+    checkpoint_minutes: float = 5.0
+    log_every: int = 10
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if not self.minutes > 0:
+            raise ValueError(f"minutes={self.minutes} must be > 0")
+        shares = self.tokenizer_share + (self.teacher_share + self.align_share if self.teacher else 0)
+        for name in ("tokenizer_share", "teacher_share", "align_share"):
+            if not 0 <= getattr(self, name) < 1:
+                raise ValueError(f"{name}={getattr(self, name)} is out of range; valid: [0, 1)")
+        if shares >= 1:
+            raise ValueError(f"phase shares sum to {shares:.2f}; they must leave the main phase a share (< 1)")
+        unknown = set(self.max_steps) - set(PHASES)
+        if unknown:
+            raise ValueError(f"max_steps names unknown phases {sorted(unknown)}; valid: {PHASES}")
+        if self.decoder_latents not in DECODER_LATENTS:
+            raise ValueError(f"decoder_latents={self.decoder_latents!r} is not valid; choose one of {DECODER_LATENTS}")
+        for name in ("batch_size", "log_every"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name}={getattr(self, name)} must be >= 1")
+        for name in ("lr", "grad_clip", "checkpoint_minutes"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name}={getattr(self, name)} must be > 0")
+        for name in ("weight_decay", "wm_weight", "act_weight", "eval_every_minutes"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"{name}={getattr(self, name)} must be >= 0")
+        for name in ("eval_episodes", "final_eval_episodes"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name}={getattr(self, name)} must be >= 0")
+
+    def phase_seconds(self, phase: str) -> float:
+        total = self.minutes * 60
+        if phase == "tokenizer":
+            return self.tokenizer_share * total
+        if phase in ("teacher", "align"):
+            return getattr(self, f"{phase}_share") * total if self.teacher else 0.0
+        if phase == "cache":
+            return float("inf")
+        used = sum(self.phase_seconds(p) for p in ("tokenizer", "teacher", "align"))
+        return total - used
+
+
+def build_model(env_config: dict, preset: str, model_overrides: dict | None = None, seed: int = 0):
+    """An SB3 ``PPO(WorldVLNPolicy, ...)`` sized by the demonstrations' env (one batched sub-env)."""
+    from stable_baselines3 import PPO
+
+    from sb3_worldvln.envs.vec_env import AerialVLNVecEnv
+    from sb3_worldvln.policy import WorldVLNPolicy
+
+    env = AerialVLNVecEnv(1, **env_config)
+    return PPO(WorldVLNPolicy, env, n_steps=16, batch_size=16, seed=seed, device="cpu",
+               policy_kwargs=dict(preset=preset, **(model_overrides or {})))
+
+
+class Trainer:
+    """Runs the stage-1 phases on one demonstration folder, writing everything under ``out_dir``.
+
+    :param data: the demonstrations (:class:`DemoData`).
+    :param out_dir: checkpoints, token cache, tensorboard logs (``tb/``), ``model.zip``, ``history.json``.
+    """
+
+    def __init__(self, data: DemoData, out_dir: str | os.PathLike, config: SFTConfig, progress: bool = True) -> None:
+        self.data, self.out_dir, self.config, self.progress = data, os.fspath(out_dir), config, progress
+        os.makedirs(self.out_dir, exist_ok=True)
+        torch.manual_seed(config.seed)
+        env_config = {k: v for k, v in data.env_config.items()}
+        self.model = build_model(env_config, config.preset, config.model_overrides, config.seed)
+        self.policy = self.model.policy
+        self.policy.set_training_mode(True)
+        extractor = self.policy.extractor
+        self.tokenizer, self.text_encoder, self.world_model = (
+            extractor.tokenizer, extractor.text_encoder, extractor.world_model)
+        self.decoder = self.policy.action_decoder
+        self.mconfig = self.policy.config
+        self.teacher = VideoActionTeacher(self.mconfig)
+        self.rng = np.random.default_rng(config.seed)
+        self.state = {"phase": PHASES[0], "step": 0, "elapsed": 0.0, "total_steps": 0, "samples": 0,
+                      "train_seconds": 0.0, "history": [], "phase_stats": {}}
+        self.optimizers: dict[str, torch.optim.Optimizer] = {}
+        self.cache: TokenCache | None = None
+        self.writer = None
+        self.k_lat = self.mconfig.clip_latent_frames
+
+    # ------------------------------------------------------------------------------ checkpoints
+    def _optimizer(self, phase: str) -> torch.optim.Optimizer:
+        if phase not in self.optimizers:
+            params = {
+                "tokenizer": lambda: self.tokenizer.parameters(),
+                "teacher": lambda: self.teacher.parameters(),
+                "align": lambda: [p for n in ("embed_conv", "upsample", "project")
+                                  for p in getattr(self.decoder, n).parameters()],
+                "main": lambda: [p for m in (self.text_encoder, self.world_model, self.decoder)
+                                 for p in m.parameters()],
+            }[phase]()
+            self.optimizers[phase] = torch.optim.AdamW(params, lr=self.config.lr,
+                                                       weight_decay=self.config.weight_decay)
+        return self.optimizers[phase]
+
+    def save_checkpoint(self) -> None:
+        payload = {
+            "state": self.state,
+            "config": asdict(self.config),
+            "policy": self.policy.state_dict(),
+            "teacher": self.teacher.state_dict(),
+            "optimizers": {k: o.state_dict() for k, o in self.optimizers.items()},
+            "rng": self.rng.bit_generator.state,
+            "torch_rng": torch.get_rng_state(),
+        }
+        buffer = io.BytesIO()
+        torch.save(payload, buffer)
+        atomic_write_bytes(os.path.join(self.out_dir, CHECKPOINT), buffer.getvalue())
+        self._last_checkpoint = time.perf_counter()
+
+    def load_checkpoint(self) -> bool:
+        """Restore the last checkpoint of ``out_dir``; False if there is none."""
+        path = os.path.join(self.out_dir, CHECKPOINT)
+        if not os.path.exists(path):
+            return False
+        payload = torch.load(path, map_location="cpu", weights_only=False)
+        self.state = payload["state"]
+        self.policy.load_state_dict(payload["policy"])
+        self.teacher.load_state_dict(payload["teacher"])
+        for name, opt_state in payload["optimizers"].items():
+            self._optimizer(name).load_state_dict(opt_state)
+        self.rng.bit_generator.state = payload["rng"]
+        torch.set_rng_state(payload["torch_rng"])
+        return True
+
+    # ------------------------------------------------------------------------------------ run
+    def run(self, resume: bool = False):
+        """Run (or continue) every phase; returns the SB3 model, also saved as ``model.zip``."""
+        from torch.utils.tensorboard import SummaryWriter
+
+        if resume:
+            self.load_checkpoint()
+        self.writer = SummaryWriter(os.path.join(self.out_dir, "tb"))
+        self._last_checkpoint = time.perf_counter()
+        try:
+            for phase in PHASES[PHASES.index(self.state["phase"]):]:
+                if self.state["phase"] != phase:
+                    self.state.update(phase=phase, step=0, elapsed=0.0)
+                getattr(self, f"_phase_{phase}")()
+                self.state["phase_stats"][phase] = {"steps": self.state["step"], "seconds": self.state["elapsed"]}
+                self.save_checkpoint()
+            self.state["phase"] = "done"
+            self._final()
+        finally:
+            self.writer.close()
+        return self.model
+
+    def _loop(self, phase: str, step_fn, samples_per_step: int, on_step=None) -> None:
+        """Run ``step_fn() -> dict of floats`` until the phase's time or step budget is spent."""
+        from tqdm.auto import tqdm
+
+        budget = self.config.phase_seconds(phase)
+        max_steps = self.config.max_steps.get(phase)
+        if budget <= 0 or max_steps == 0:
+            return
+        bar = tqdm(desc=phase, unit="step", initial=self.state["step"], total=max_steps, disable=not self.progress)
+        while self.state["elapsed"] < budget and (max_steps is None or self.state["step"] < max_steps):
+            t0 = time.perf_counter()
+            scalars = step_fn()
+            dt = time.perf_counter() - t0
+            self.state["elapsed"] += dt
+            self.state["train_seconds"] += dt
+            self.state["step"] += 1
+            self.state["total_steps"] += 1
+            self.state["samples"] += samples_per_step
+            if self.state["step"] % self.config.log_every == 0 or self.state["step"] == 1:
+                for key, value in scalars.items():
+                    self.writer.add_scalar(f"{phase}/{key}", value, self.state["total_steps"])
+                self.writer.add_scalar(f"{phase}/samples_per_s", samples_per_step / dt, self.state["total_steps"])
+                bar.set_postfix({k: f"{v:.3f}" for k, v in scalars.items()})
+            bar.update(1)
+            if on_step is not None:
+                on_step()
+            if time.perf_counter() - self._last_checkpoint > self.config.checkpoint_minutes * 60:
+                self.save_checkpoint()
+        bar.close()
+
+    def _step(self, phase: str, loss: torch.Tensor, params) -> None:
+        opt = self._optimizer(phase)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        nn.utils.clip_grad_norm_(list(params), self.config.grad_clip)
+        opt.step()
+
+    def _sample(self) -> np.ndarray:
+        return self.rng.integers(0, len(self.data), self.config.batch_size)
+
+    # ---------------------------------------------------------------------------------- phases
+    def _phase_tokenizer(self) -> None:
+        self.tokenizer.requires_grad_(True)
+        try:
+            self._loop("tokenizer", lambda: self.tokenizer_step(self._sample()), self.config.batch_size)
+        finally:
+            self.tokenizer.requires_grad_(False)  # frozen from here on, as the paper freezes its VAE
+
+    def _cache_path(self) -> str:
+        return os.path.join(self.out_dir, "tokens.npz")
+
+    def _phase_cache(self) -> None:
+        t0 = time.perf_counter()
+        self.tokenizer.eval()
+        self.cache = TokenCache.build(self.tokenizer, self.data, progress=self.progress)
+        self.cache.save(self._cache_path())
+        self.state["elapsed"] = time.perf_counter() - t0
+        self.state["train_seconds"] += self.state["elapsed"]
+
+    def _ensure_cache(self) -> TokenCache:
+        if self.cache is None:
+            self.cache = TokenCache.load(self._cache_path())
+        return self.cache
+
+    def _phase_teacher(self) -> None:
+        self._loop("teacher", lambda: self.teacher_step(self._sample()), self.config.batch_size)
+
+    def _phase_align(self) -> None:
+        if not self.config.teacher:
+            return
+        self._loop("align", lambda: self.align_step(self._sample()), self.config.batch_size)
+        self.decoder.load_teacher_backbone(self.teacher)
+
+    def _phase_main(self) -> None:
+        every = self.config.eval_every_minutes * 60
+
+        def on_step():
+            if every and self.state["elapsed"] >= self.state.setdefault("next_eval", every):
+                self.state["next_eval"] += every
+                self.evaluate(self.config.eval_episodes)
+
+        self._loop("main", lambda: self.main_step(self._sample()), self.config.batch_size, on_step)
+
+    # ------------------------------------------------------------------------------ one step each
+    def tokenizer_step(self, index: np.ndarray) -> dict[str, float]:
+        """One tokenizer update on the K + 1 frame clips of samples ``index`` (the tokenizer must
+        require gradients, as in the tokenizer phase)."""
+        losses = self.tokenizer.losses(torch.from_numpy(self.data.segment_frames(index)))
+        self._step("tokenizer", losses["loss"], self.tokenizer.parameters())
+        return {k: float(v.detach()) for k, v in losses.items()}
+
+    def teacher_step(self, index: np.ndarray) -> dict[str, float]:
+        """One teacher update: raw frames of samples ``index`` -> their expert actions."""
+        frames = torch.from_numpy(self.data.segment_frames(index))
+        loss = self.teacher.action_loss(self.teacher(frames), torch.from_numpy(self.data.expert_action[index]))
+        self._step("teacher", loss, self.teacher.parameters())
+        return {"loss": float(loss.detach())}
+
+    def align_step(self, index: np.ndarray) -> dict[str, float]:
+        """One update of the decoder's embedding towards the teacher's tokens (ground-truth latents)."""
+        with torch.no_grad():
+            target = self.teacher.embed(torch.from_numpy(self.data.segment_frames(index)))
+            latents = self.tokenizer.embed(self._ensure_cache().batch(index))
+        tokens = self.decoder.embed(latents[:, -self.k_lat - 1 : -self.k_lat], latents[:, -self.k_lat :])
+        loss = alignment_loss(tokens, target)
+        self._step("align", loss, self._optimizer("align").param_groups[0]["params"])
+        return {"loss": float(loss.detach())}
+
+    def main_step(self, index: np.ndarray) -> dict[str, float]:
+        """One update of text encoder, world model and decoder on L_wm + L_act of samples ``index``."""
+        losses = self.main_losses(index)
+        self._step("main", losses["loss"], self._optimizer("main").param_groups[0]["params"])
+        return {k: float(v.detach()) for k, v in losses.items()}
+
+    def main_losses(self, index: np.ndarray) -> dict[str, torch.Tensor]:
+        """L_wm and L_act of samples ``index`` from the cached tokens; ``loss`` is their weighted sum."""
+        cache = self._ensure_cache()
+        cfg = self.config
+        tokens = cache.batch(index)
+        ids = torch.from_numpy(self.data.instruction[index])
+        used = int((ids != 0).any(0).nonzero().max()) + 1 if bool((ids != 0).any()) else 1
+        text, mask = self.text_encoder(ids[:, :used])
+        state = torch.from_numpy(self.data.state[index]) if self.mconfig.state_dim else None
+        split = self.policy.extractor.split_clips
+        clips = [list(c) for c in zip(*(split(t) for t in tokens))]
+        quantizer = self.tokenizer.quantizer
+        l_wm = self.world_model.loss(text, mask, state, clips, quantizer)
+        with torch.no_grad():
+            latents = self.tokenizer.embed(tokens)  # (B, T_lat, C, h, w) ground-truth quantised latents
+        last, target = latents[:, -self.k_lat - 1 : -self.k_lat], latents[:, -self.k_lat :]
+        actions = torch.from_numpy(self.data.expert_action[index])
+        out = {"wm": l_wm}
+        act_terms = []
+        if cfg.decoder_latents in ("gt", "both"):
+            out["act_gt"] = self.decoder.action_loss(self.decoder(last, target), actions)
+            act_terms.append(out["act_gt"])
+        if cfg.decoder_latents in ("predicted", "both"):
+            observed = split(latents[:, : -self.k_lat])
+            if cfg.predicted_grad:
+                pred = self._predict(text, mask, state, observed)
+            else:
+                with torch.no_grad():
+                    pred = self._predict(text, mask, state, observed)
+            out["act_pred"] = self.decoder.action_loss(self.decoder(last, pred), actions)
+            act_terms.append(out["act_pred"])
+        out["act"] = sum(act_terms) / len(act_terms)
+        out["loss"] = cfg.wm_weight * l_wm + cfg.act_weight * out["act"]
+        return out
+
+    def _predict(self, text, mask, state, observed: list[torch.Tensor]) -> torch.Tensor:
+        """The latent the policy decodes at inference: ``predict_clip`` in ``"expected"`` mode."""
+        cache = self.world_model.context(text, mask, state, observed)
+        return self.world_model.predict_clip(cache, self.tokenizer.quantizer, "expected").latent
+
+    # ---------------------------------------------------------------------------------- output
+    def evaluate(self, episodes: int, split: str = "val") -> dict:
+        """Success rate of the current policy on ``episodes`` episodes of ``split`` (logged)."""
+        from sb3_worldvln.evaluation import SB3Policy, evaluate
+
+        self.policy.set_training_mode(False)
+        env_config = {k: v for k, v in self.data.env_config.items() if k != "suite"}
+        t0 = time.perf_counter()
+        result = evaluate(SB3Policy(self.model), self.data.env_config["suite"], split, episodes=episodes,
+                          progress=False, **env_config)
+        self.policy.set_training_mode(True)
+        summary = result.summary()
+        record = {"total_steps": self.state["total_steps"], "train_seconds": self.state["train_seconds"],
+                  "split": split, "episodes": episodes, "sr": summary["sr"], "ne": summary["ne"],
+                  "classes": {c: v["sr"] for c, v in summary["classes"].items()},
+                  "eval_seconds": time.perf_counter() - t0}
+        self.state["history"].append(record)
+        self.writer.add_scalar(f"eval/{split}_sr", summary["sr"], self.state["total_steps"])
+        self.writer.add_scalar(f"eval/{split}_ne", summary["ne"], self.state["total_steps"])
+        if self.progress:
+            print(f"[sft] {split} SR {summary['sr']:.1f}% NE {summary['ne']:.2f} m after "
+                  f"{self.state['train_seconds'] / 60:.1f} min, {self.state['total_steps']} steps", flush=True)
+        return record
+
+    def _final(self) -> None:
+        if self.config.final_eval_episodes:
+            self.evaluate(self.config.final_eval_episodes)
+        self.save_checkpoint()
+        self.policy.set_training_mode(False)
+        buffer_path = os.path.join(self.out_dir, MODEL_ZIP)
+        self.model.save(buffer_path)
+        main = self.state["phase_stats"].get("main", {})
+        report = {
+            "config": asdict(self.config),
+            "env_config": self.data.env_config,
+            "demonstrations": {"episodes": int(len(self.data.episode_ids)), "samples": len(self.data)},
+            "phases": self.state["phase_stats"],
+            "main_samples_per_s": (main.get("steps", 0) * self.config.batch_size / main["seconds"]
+                                   if main.get("seconds") else None),
+            "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+            "history": self.state["history"],
+        }
+        atomic_write_text(os.path.join(self.out_dir, "history.json"), json.dumps(report, indent=1))
+        self.report = report
+
+
+def supervised_pretrain(
+    demos: str | os.PathLike,
+    out_dir: str | os.PathLike,
+    config: SFTConfig | None = None,
+    resume: bool = False,
+    progress: bool = True,
+    **config_kwargs,
+):
+    """Stage 1 on the demonstrations in ``demos``; returns the trained SB3 model (``out_dir/model.zip``).
+
+    :param config: an :class:`SFTConfig`, or its fields as keyword arguments.
+    :param resume: continue from ``out_dir/checkpoint.pt`` (phase, step, weights, optimizers).
+    """
+    if config is None:
+        config = SFTConfig(**config_kwargs)
+    elif config_kwargs:
+        raise ValueError("pass either config or its fields, not both")
+    trainer = Trainer(DemoData(demos), out_dir, config, progress)
+    return trainer.run(resume=resume)

@@ -1,0 +1,202 @@
+import json
+import os
+
+import numpy as np
+import pytest
+import torch
+from stable_baselines3 import PPO
+
+from sb3_worldvln import GRPO
+from sb3_worldvln.envs.config import EnvConfig
+from sb3_worldvln.envs.core import SimulatorCore
+from sb3_worldvln.envs.vec_env import AerialVLNVecEnv
+from sb3_worldvln.sft import DemoData, SFTConfig, Trainer, collect_demonstrations, observation_frames
+from sb3_worldvln.sft.train import CHECKPOINT, MODEL_ZIP
+
+ENV = dict(height=32, width=32)
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+@pytest.fixture(scope="module")
+def demos(tmp_path_factory):
+    path = tmp_path_factory.mktemp("demos")
+    collect_demonstrations("uavflow", path, 12, n_envs=4, shard_episodes=5, progress=False, **ENV)
+    return path
+
+
+def _config(**kw):
+    steps = kw.pop("max_steps", dict(tokenizer=2, teacher=2, align=2, main=3))
+    return SFTConfig(preset="tiny", minutes=30, batch_size=8, max_steps=steps, **kw)
+
+
+def test_demonstrations_shards_and_manifest(demos):
+    manifest = json.loads((demos / "manifest.json").read_text())
+    assert [s["episodes"] for s in manifest["shards"]] == [5, 5, 2]
+    assert manifest["episodes"] == 12 and manifest["complete"]
+    data = DemoData(demos)
+    assert list(data.episode_ids) == list(range(12))
+    assert len(data) == manifest["samples"] == sum(s["samples"] for s in manifest["shards"])
+    # Every episode's video is its first frame plus K frames per recorded segment, segments 0, 1, ...
+    for e in range(12):
+        segments = data.segment[data.sample_episode == e]
+        assert list(segments) == list(range(len(segments)))
+        assert data.video_len[e] == 1 + 8 * len(segments)
+    # The oracle ends every episode with a stop segment (all zero), recorded as a label.
+    last = [np.flatnonzero(data.sample_episode == e)[-1] for e in range(12)]
+    assert np.allclose(data.expert_action[last], 0)
+
+
+def test_observation_frames_and_labels_replay_the_env(demos):
+    data = DemoData(demos)
+    core = SimulatorCore(EnvConfig.from_kwargs(suite="uavflow", **ENV), 1)
+    e = 7
+    infos = core.reset_slots([0], [np.random.default_rng(0)], [{"episode_id": int(data.episode_ids[e])}])
+    video = data.frames[data.video_start[e] : data.video_start[e] + data.video_len[e]]
+    for j, i in enumerate(np.flatnonzero(data.sample_episode == e)):
+        obs = core.observations()
+        np.testing.assert_array_equal(observation_frames(video, j, 8, 8), obs["frames"][0])
+        np.testing.assert_array_equal(data.instruction[i], obs["instruction"][0])
+        np.testing.assert_allclose(data.state[i], obs["state"][0])
+        np.testing.assert_allclose(data.expert_action[i], infos[0]["expert_action"])
+        _, _, _, infos = core.step(core.check_actions(data.action[i][None]))
+
+
+def test_resume_skips_finished_shards_and_rejects_other_arguments(demos, tmp_path):
+    mtimes = {f: os.stat(demos / f).st_mtime_ns for f in os.listdir(demos)}
+    collect_demonstrations("uavflow", demos, 12, n_envs=4, shard_episodes=5, progress=False, **ENV)
+    assert {f: os.stat(demos / f).st_mtime_ns for f in os.listdir(demos)} == mtimes
+    with pytest.raises(ValueError, match="different collection"):
+        collect_demonstrations("uavflow", demos, 13, n_envs=4, shard_episodes=5, progress=False, **ENV)
+    # An interrupted collection: a copy holding only the first shard completes the other two, identically.
+    copy = tmp_path / "partial"
+    copy.mkdir()
+    manifest = json.loads((demos / "manifest.json").read_text())
+    manifest["shards"] = manifest["shards"][:1]
+    (copy / "manifest.json").write_text(json.dumps(manifest))
+    (copy / "shard_00000.npz").write_bytes((demos / "shard_00000.npz").read_bytes())
+    collect_demonstrations("uavflow", copy, 12, n_envs=4, shard_episodes=5, progress=False, **ENV)
+    for name in ("shard_00001.npz", "shard_00002.npz"):
+        with np.load(demos / name) as a, np.load(copy / name) as b:
+            for key in a.files:
+                np.testing.assert_array_equal(a[key], b[key])
+
+
+def test_dagger_noise_executes_perturbed_actions_with_expert_labels(tmp_path):
+    collect_demonstrations("uavflow", tmp_path, 2, n_envs=2, progress=False, noise_prob=1.0, **ENV)
+    data = DemoData(tmp_path)
+    assert not np.allclose(data.action, data.expert_action)
+    core = SimulatorCore(EnvConfig.from_kwargs(suite="uavflow", **ENV), 1)
+    infos = core.reset_slots([0], [np.random.default_rng(0)], [{"episode_id": 0}])
+    for i in np.flatnonzero(data.sample_episode == 0):
+        np.testing.assert_allclose(data.expert_action[i], infos[0]["expert_action"])
+        _, _, _, infos = core.step(core.check_actions(data.action[i][None]))
+
+
+def test_token_cache_equals_the_extractors_clip_tokens(demos, tmp_path):
+    trainer = Trainer(DemoData(demos), tmp_path, _config(max_steps=dict(tokenizer=1, main=0)), progress=False)
+    trainer.run()
+    data, extractor = trainer.data, trainer.policy.extractor
+    for i in range(len(data)):
+        e = data.sample_episode[i]
+        video = data.frames[data.video_start[e] : data.video_start[e] + data.video_len[e]]
+        seg = data.segment[i]
+        frames = np.concatenate([observation_frames(video, seg, 8, 8), video[1 + seg * 8 : 1 + (seg + 1) * 8]])
+        expected = extractor.clip_tokens(torch.from_numpy(frames)[None])
+        got = [list(c) for c in zip(*(extractor.split_clips(t) for t in trainer.cache.batch(np.array([i]))))]
+        assert len(got) == len(expected) == 3  # first frame, context clip, target clip
+        for clip_expected, clip_got in zip(expected, got):
+            for a, b in zip(clip_expected, clip_got):
+                torch.testing.assert_close(a, b, rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("decoder_latents", ["gt", "predicted"])
+def test_main_steps_reduce_the_loss_on_a_fixed_batch(demos, tmp_path, decoder_latents):
+    torch.manual_seed(0)
+    trainer = Trainer(DemoData(demos), tmp_path, _config(decoder_latents=decoder_latents, lr=3e-3,
+                                                        max_steps=dict(tokenizer=2, main=0)), progress=False)
+    trainer.run()
+    index = np.arange(8)
+    with torch.no_grad():
+        before = {k: float(v) for k, v in trainer.main_losses(index).items()}
+    for _ in range(20):
+        trainer.main_step(index)
+    with torch.no_grad():
+        after = {k: float(v) for k, v in trainer.main_losses(index).items()}
+    assert after["wm"] < 0.8 * before["wm"]
+    assert after["act"] < 0.8 * before["act"]
+
+
+def test_tokenizer_phase_reduces_reconstruction_error_and_freezes_the_tokenizer(demos, tmp_path):
+    torch.manual_seed(0)
+    trainer = Trainer(DemoData(demos), tmp_path, _config(lr=3e-3, max_steps=dict(tokenizer=0, main=0)),
+                      progress=False)
+    index = np.arange(8)
+    trainer.tokenizer.requires_grad_(True)
+    first = trainer.tokenizer_step(index)["reconstruction"]
+    for _ in range(20):
+        last = trainer.tokenizer_step(index)["reconstruction"]
+    assert last < 0.75 * first
+    trainer.run()
+    assert not any(p.requires_grad for p in trainer.tokenizer.parameters())
+
+
+def test_checkpoint_resume_continues_the_step_count(demos, tmp_path):
+    cfg = _config(teacher=True)
+    first = Trainer(DemoData(demos), tmp_path, cfg, progress=False)
+    first.run()
+    assert first.state["phase_stats"]["main"]["steps"] == 3
+    assert first.state["total_steps"] == 2 + 2 + 2 + 3
+    saved = {k: v.clone() for k, v in first.policy.state_dict().items()}
+
+    more = _config(teacher=True, max_steps=dict(tokenizer=2, teacher=2, align=2, main=5))
+    second = Trainer(DemoData(demos), tmp_path, more, progress=False)
+    assert second.load_checkpoint()
+    for key, value in second.policy.state_dict().items():
+        torch.testing.assert_close(value, saved[key])
+    assert second.optimizers["main"].state_dict()["state"]  # Adam moments came back
+    # A finished run resumed with a larger main budget: it re-enters the main phase at step 3.
+    second.state["phase"] = "main"
+    second.state["step"] = 3
+    second.run(resume=False)
+    assert second.state["phase_stats"]["main"]["steps"] == 5
+    assert second.state["total_steps"] == 2 + 2 + 2 + 5
+
+
+def test_resume_mid_run_restarts_where_it_stopped(demos, tmp_path):
+    # Stop after the tokenizer phase (main budget 0 steps), then resume with 3 main steps.
+    Trainer(DemoData(demos), tmp_path, _config(max_steps=dict(tokenizer=2, main=0)), progress=False).run()
+    trainer = Trainer(DemoData(demos), tmp_path, _config(), progress=False)
+    trainer.load_checkpoint()
+    trainer.state.update(phase="main", step=0, elapsed=0.0)
+    trainer.save_checkpoint()
+    resumed = Trainer(DemoData(demos), tmp_path, _config(), progress=False)
+    resumed.run(resume=True)
+    assert resumed.state["phase_stats"]["main"]["steps"] == 3
+    assert resumed.state["phase_stats"]["tokenizer"]["steps"] == 2  # not trained again
+    assert os.path.exists(tmp_path / CHECKPOINT)
+
+
+def test_saved_zip_loads_in_ppo_and_starts_grpo_and_predicts_the_same(demos, tmp_path):
+    trainer = Trainer(DemoData(demos), tmp_path, _config(final_eval_episodes=2), progress=False)
+    model = trainer.run()
+    assert trainer.report["history"][-1]["episodes"] == 2
+    path = tmp_path / MODEL_ZIP
+    env = AerialVLNVecEnv(4, **ENV)
+    obs = env.reset()
+    expected, _ = model.predict(obs, deterministic=True)
+    loaded = PPO.load(path, env=env, device="cpu")
+    np.testing.assert_allclose(loaded.predict(obs, deterministic=True)[0], expected, atol=1e-6)
+    fresh = GRPO("WorldVLNPolicy", env, device="cpu", policy_kwargs=dict(preset="tiny"))
+    fresh.set_parameters(str(path), exact_match=False)
+    np.testing.assert_allclose(fresh.predict(obs, deterministic=True)[0], expected, atol=1e-6)
+    # GRPO regularises towards the loaded stage-1 policy, not the random initialisation.
+    ref = fresh.ref_policy.state_dict()
+    for key, value in fresh.policy.state_dict().items():
+        torch.testing.assert_close(ref[key], value)
