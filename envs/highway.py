@@ -790,8 +790,8 @@ class ParkingInstructEnv(_DrivingEnv):
 
     ## Rewards and info
     As :class:`HighwayInstructEnv` with ``distance_to_goal`` = distance to the spot centre (m);
-    ``class_id`` is ``"park_top"`` or ``"park_bottom"``; ``expert_action`` comes from a two-stage
-    pure-pursuit planner (aisle approach point in front of the spot, then straight in).
+    ``class_id`` is ``"park_top"`` or ``"park_bottom"``; ``expert_action`` comes from a pure-pursuit
+    planner (down the aisle's centre line to the spot's column, then straight in).
     """
 
     task = "parking"
@@ -853,33 +853,37 @@ class ParkingInstructEnv(_DrivingEnv):
         return {"heading_error_deg": float(np.rad2deg(abs(err))), "speed": float(ego.speed)}
 
     def _expert_segment(self) -> np.ndarray:
-        """Pure pursuit along the line through the spot's centre, starting 9 m into the aisle:
-        approach the aisle point, then the spot centre, at most 4 m/s, braking to stop there."""
+        """Pure pursuit (5 m look-ahead) along a path down the aisle's centre line to the spot's
+        column, then straight into the spot; at most 4 m/s, slowing to stop at the spot centre."""
         cfg = self.config
         ghost = self._ghost()
         goal = self.inner.vehicle.goal
-        direction = np.array([np.cos(goal.heading), np.sin(goal.heading)])  # into the spot
-        entry = goal.position - 13.0 * direction
+        path = np.array([[self.start_position[0], 0.0], [goal.position[0], 0.0], goal.position])
+        seg = np.diff(path, axis=0)
+        seg_len = np.linalg.norm(seg, axis=1)
+        starts = np.concatenate([[0.0], np.cumsum(seg_len)])
+        total = starts[-1]
         out = np.zeros(self.action_space.shape, dtype=np.float32)
-        wheelbase = ghost.LENGTH
         for k in range(cfg.segment_len):
-            rel = ghost.position - goal.position
-            along = float(rel @ direction)  # < 0 outside the spot
-            lateral = float(rel @ np.array([-direction[1], direction[0]]))
-            if along < -13.0 or abs(lateral) > 1.5 and along < -4.0:
-                target = entry if np.linalg.norm(ghost.position - entry) > 3.0 else goal.position
-            else:
-                target = goal.position
-            # Carrot on the spot line ahead of the car's projection, so the heading aligns on the way in.
-            if target is goal.position:
-                target = goal.position + min(0.0, along + 4.0) * direction
+            s_near, d_near = 0.0, np.inf
+            for i in range(2):
+                if seg_len[i] < 1e-6:
+                    continue
+                u = np.clip((ghost.position - path[i]) @ seg[i] / seg_len[i] ** 2, 0.0, 1.0)
+                d = np.linalg.norm(path[i] + u * seg[i] - ghost.position)
+                if d < d_near:
+                    s_near, d_near = starts[i] + u * seg_len[i], d
+            s_target = min(s_near + 5.0, total)
+            i = min(int(np.searchsorted(starts, s_target, side="right")) - 1, 1)
+            target = path[i] + (s_target - starts[i]) / max(seg_len[i], 1e-6) * seg[i]
             to_target = target - ghost.position
-            alpha = np.arctan2(to_target[1], to_target[0]) - ghost.heading
-            alpha = (alpha + np.pi) % (2 * np.pi) - np.pi
-            lookahead = max(np.linalg.norm(to_target), 2.0)
-            steering = float(np.arctan2(2 * wheelbase * np.sin(alpha), lookahead))
-            distance = float(np.linalg.norm(goal.position - ghost.position))
-            target_speed = min(4.0, 0.8 * distance) if abs(alpha) < np.pi / 2 else 1.5
+            alpha = (np.arctan2(to_target[1], to_target[0]) - ghost.heading + np.pi) % (2 * np.pi) - np.pi
+            curvature = 2.0 * np.sin(alpha) / max(np.linalg.norm(to_target), 1.0)
+            # highway-env's bicycle: heading rate = v sin(beta) / (L / 2), beta = atan(tan(delta) / 2).
+            beta = np.arcsin(np.clip(curvature * ghost.LENGTH / 2, -1.0, 1.0))
+            steering = float(np.arctan(2.0 * np.tan(beta)))
+            remaining = total - s_near + d_near
+            target_speed = min(4.0, 0.8 * remaining) if abs(alpha) < np.pi / 2 else 2.0
             accel = 2.0 * (target_speed - ghost.speed)
             out[k] = self._to_action(accel, steering)
             self._advance_ghost(ghost, out[k])
