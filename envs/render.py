@@ -32,7 +32,7 @@ import math
 
 import numba
 import numpy as np
-from numba import njit, prange
+from numba import cuda, njit, prange
 
 from sb3_worldvln.envs.render_reference import (
     DISC_LIFT,
@@ -96,17 +96,16 @@ class Renderer:
         cams = camera_frames(poses, self.pitch_deg)
         if self.backend == "numpy":
             return render_numpy(batch, scene_index, cams, self.height, self.width, self.focal)
-        if self.backend == "cuda":
-            from sb3_worldvln.envs.render_cuda import render_cuda
-
-            return render_cuda(batch, scene_index, cams, self.height, self.width, self.focal)
-        n_tiles = _cdiv(self.height, TILE) * _cdiv(self.width, TILE)
-        _render_kernel(
+        style = pack_style(batch)
+        cam_geo, cam_n, cam_roads, cam_nroads = _cull_cameras(
             batch.prim_kind, batch.prim_params, batch.prim_colour, batch.offsets, batch.roads,
-            batch.road_offsets, batch.ground_colour, batch.road_colour, batch.sky_horizon,
-            batch.sky_zenith, batch.fog_colour, batch.light_dir, batch.scalars, scene_index, cams,
-            self.focal, self._task_order(n_cams * n_tiles), out,
+            batch.road_offsets, batch.scalars, scene_index, cams, self.focal, self.height, self.width,
         )
+        if self.backend == "cuda":
+            return _render_cuda(cam_geo, cam_n, cam_roads, cam_nroads, style, scene_index, cams, self.focal, out)
+        n_tiles = _cdiv(self.height, TILE) * _cdiv(self.width, TILE)
+        _render_tiles(cam_geo, cam_n, cam_roads, cam_nroads, style, scene_index, cams, self.focal,
+                      self._task_order(n_cams * n_tiles), out)
         return out
 
     def render_scene(self, scene: Scene, poses: np.ndarray) -> np.ndarray:
@@ -149,8 +148,6 @@ class Renderer:
 def cuda_available() -> bool:
     """Whether numba.cuda can see a CUDA GPU (False, never an error, where CUDA is absent)."""
     try:
-        from numba import cuda
-
         return bool(cuda.is_available())
     except Exception:  # noqa: BLE001 - a broken CUDA install means "not available"
         return False
@@ -160,8 +157,33 @@ def _cdiv(a: int, b: int) -> int:
     return -(-a // b)
 
 
+def pack_style(batch: SceneBatch) -> np.ndarray:
+    """Per-scene shading constants as one (S, STYLE_WIDTH) float64 array, columns ``S_*``."""
+    return np.ascontiguousarray(np.concatenate(
+        [batch.ground_colour, batch.road_colour, batch.sky_horizon, batch.sky_zenith, batch.fog_colour,
+         batch.light_dir, batch.scalars], axis=1), np.float64)
+
+
+# Columns of pack_style's rows.
+S_GROUND, S_ROAD, S_HORIZON, S_ZENITH, S_FOG, S_LIGHT = 0, 3, 6, 9, 12, 15
+S_TILE, S_CONTRAST, S_FOG_START, S_FOG_END, S_AMBIENT, STYLE_WIDTH = 18, 19, 20, 21, 22, 23
+
+# Columns of the per-camera primitive records ``cam_geo`` (B, max primitives, G_WIDTH) float64:
+# the bounding sphere in camera coordinates (right, up, forward, radius); the nearest distance any
+# hit can have; the kind; the primitive's index in the batch (ties go to the lower index, as in the
+# references); the albedo; then the parameters made relative to the camera origin, so that each ray
+# test starts from precomputed differences:
+#   box:      lo_x, lo_y, lo_z, hi_x, hi_y, hi_z (minus the origin)
+#   cylinder: ox - cx, oy - cy, (ox - cx)^2 + (oy - cy)^2 - r^2, z0 - oz, z1 - oz, r^2, r
+#   sphere:   ox - cx, oy - cy, oz - cz, |o - c|^2 - r^2, r
+#   disc:     z + DISC_LIFT - oz, ox - cx, oy - cy, r^2
+G_SPHERE, G_NEAR, G_KIND, G_INDEX, G_ALBEDO, G_REL, G_WIDTH = 0, 4, 5, 6, 7, 10, 17
+GROUND = float(1 << 30)  # "primitive index" of the ground: primitives win ties with it
+
+
 # ---------------------------------------------------------------------------------------------
-# numba kernel. The helpers are plain @njit functions (inlined by LLVM into the kernel).
+# Kernels. The helpers are plain @njit functions: the CPU kernels and the CUDA kernel call the
+# same ones (numba.cuda compiles @njit functions as device functions).
 
 
 @njit(cache=True, fastmath=True)
@@ -178,21 +200,9 @@ def _bounding_sphere(kind, q):
     return x, y, z, float(q[3])
 
 
-# Per-camera primitive record, columns of ``cam_geo``: bounding sphere in camera coordinates (right,
-# up, forward, radius), the nearest distance any hit can have, then the primitive's parameters made
-# relative to the camera origin (so each ray test starts from precomputed differences):
-#   box:      lo_x, lo_y, lo_z, hi_x, hi_y, hi_z (minus the origin)
-#   cylinder: ox - cx, oy - cy, (ox - cx)^2 + (oy - cy)^2 - r^2, z0 - oz, z1 - oz, r^2, r
-#   sphere:   ox - cx, oy - cy, oz - cz, |o - c|^2 - r^2, r
-#   disc:     z + DISC_LIFT - oz, ox - cx, oy - cy, r^2
-G_SPHERE, G_NEAR, G_REL, G_WIDTH = 0, 4, 5, 12
-GROUND = 1 << 30  # "primitive index" of the ground: primitives win ties with it, as in the references
-
-
 @njit(cache=True, fastmath=True)
-def _camera_record(kind, q, ox, oy, oz, geo):
-    """Fill the relative-parameter columns of one ``cam_geo`` row."""
-    g = geo[G_REL:]
+def _relative_params(kind, q, ox, oy, oz, g):
+    """Write the camera-relative parameters of one primitive into ``g`` (``cam_geo[..., G_REL:]``)."""
     if kind == PRIM_BOX:
         g[0] = q[0] - q[3] - ox
         g[1] = q[1] - q[4] - oy
@@ -228,10 +238,8 @@ def _camera_record(kind, q, ox, oy, oz, geo):
 
 @njit(cache=True, fastmath=True)
 def _hit(kind, geo, dx, dy, dz):
-    """Nearest hit distance > T_MIN (FAR on a miss) and a face code for :func:`_normal`.
-
-    ``geo`` is the primitive's ``cam_geo`` row; the ray starts at the camera origin.
-    """
+    """Nearest hit distance > T_MIN (FAR on a miss) of a ray from the camera origin, and a face
+    code for :func:`_normal`; ``geo`` is the primitive's ``cam_geo`` row."""
     g0 = geo[G_REL]
     g1 = geo[G_REL + 1]
     g2 = geo[G_REL + 2]
@@ -348,10 +356,76 @@ def _normal(kind, face, geo, dx, dy, dz, t):
     return nx, ny, nz
 
 
+# The code shared with the CUDA kernel avoids the builtin min / max: numba.cuda fails to compile
+# their star-args overloads when they are reached through an @njit function.
+@njit(cache=True, fastmath=True)
+def _clip01(x):
+    return 0.0 if x < 0.0 else (1.0 if x > 1.0 else x)
+
+
 @njit(cache=True, fastmath=True)
 def _to_u8(c):
-    c = min(max(c, 0.0), 1.0)
-    return np.uint8(int(c * 255.0 + 0.5))
+    return np.uint8(int(_clip01(c) * 255.0 + 0.5))
+
+
+@njit(cache=True, fastmath=True, inline="always")
+def _shade_ray(geo, local, n_local, cam_roads, n_roads, style, ox, oy, oz, dx, dy, dz):
+    """RGB in [0, 1] of the ray from (ox, oy, oz) along the unit (dx, dy, dz).
+
+    Tested against the ground, the camera's primitive records ``geo[local[:n_local]]`` (nearest
+    first) and road rectangles ``cam_roads[:n_roads]``; ``style`` is the scene's pack_style row.
+    """
+    fog_end = style[S_FOG_END]
+    # nearest hit: the ground first, then primitives until none can be nearer
+    best_t = FAR
+    best_index = GROUND
+    best_m = -1
+    best_face = 0
+    if oz > 0.0 and dz < -PARALLEL_EPS:
+        best_t = -oz / dz
+    limit = best_t if best_t < fog_end else fog_end
+    for n in range(n_local):
+        m = local[n]
+        if geo[m, G_NEAR] > limit:
+            break
+        t, face = _hit(int(geo[m, G_KIND]), geo[m], dx, dy, dz)
+        if t < fog_end and (t < best_t or (t == best_t and geo[m, G_INDEX] < best_index)):
+            best_t, best_index, best_m, best_face = t, geo[m, G_INDEX], m, face
+            limit = best_t
+    if best_t >= FAR:
+        sky = _clip01(dz)
+        return (style[S_HORIZON] + (style[S_ZENITH] - style[S_HORIZON]) * sky,
+                style[S_HORIZON + 1] + (style[S_ZENITH + 1] - style[S_HORIZON + 1]) * sky,
+                style[S_HORIZON + 2] + (style[S_ZENITH + 2] - style[S_HORIZON + 2]) * sky)
+    if best_m < 0:
+        gx = ox + best_t * dx
+        gy = oy + best_t * dy
+        albedo = S_GROUND
+        for n in range(n_roads):
+            if cam_roads[n, 0] <= gx <= cam_roads[n, 2] and cam_roads[n, 1] <= gy <= cam_roads[n, 3]:
+                albedo = S_ROAD
+                break
+        factor = 1.0
+        if albedo == S_GROUND:
+            tile = style[S_TILE]
+            parity = (int(math.floor(gx / tile)) + int(math.floor(gy / tile))) & 1
+            factor = 1.0 + style[S_CONTRAST] if parity == 0 else 1.0 - style[S_CONTRAST]
+        r = style[albedo] * factor
+        g = style[albedo + 1] * factor
+        b = style[albedo + 2] * factor
+        lam = style[S_LIGHT + 2]
+    else:
+        row = geo[best_m]
+        nx, ny, nz = _normal(int(row[G_KIND]), best_face, row, dx, dy, dz, best_t)
+        r, g, b = row[G_ALBEDO], row[G_ALBEDO + 1], row[G_ALBEDO + 2]
+        lam = nx * style[S_LIGHT] + ny * style[S_LIGHT + 1] + nz * style[S_LIGHT + 2]
+    ambient = style[S_AMBIENT]
+    shade = ambient + (1.0 - ambient) * (lam if lam > 0.0 else 0.0)
+    fog = _clip01((best_t - style[S_FOG_START]) / (fog_end - style[S_FOG_START]))
+    r *= shade
+    g *= shade
+    b *= shade
+    return (r + (style[S_FOG] - r) * fog, g + (style[S_FOG + 1] - g) * fog, b + (style[S_FOG + 2] - b) * fog)
 
 
 @njit(cache=True, fastmath=True)
@@ -379,11 +453,12 @@ def _sphere_in_frustum(planes, a, b, c, radius):
 
 @njit(cache=True, fastmath=True)
 def _cull_camera(
-    kinds, params, roads, first, last, road_first, road_last, cam, focal, half_w, half_h, fog_end, cam_k,
+    kinds, params, colours, roads, first, last, road_first, road_last, cam, focal, half_w, half_h, fog_end,
     cam_geo, cam_roads,
 ):
-    """Fill ``cam_k`` / ``cam_geo`` with the primitives ``first:last`` this camera can see, nearest
-    first, and ``cam_roads`` with the roads ``road_first:road_last`` it can see; returns both counts."""
+    """Fill ``cam_geo`` with records of the primitives ``first:last`` this camera can see, nearest
+    first, and ``cam_roads`` with the road rectangles ``road_first:road_last`` it can see; returns
+    both counts."""
     ox, oy, oz = cam[0], cam[1], cam[2]
     planes = _frustum(focal, -half_w, half_w, -half_h, half_h)
     n = np.int64(0)  # not a literal 0: keeps numba from compiling callees for a Literal[int] too
@@ -401,18 +476,20 @@ def _cull_camera(
         # insertion sort by nearest distance (tens of primitives: cheaper than argsort + gather)
         i = n
         while i > 0 and cam_geo[i - 1, G_NEAR] > near:
-            cam_k[i] = cam_k[i - 1]
             for col in range(G_WIDTH):
                 cam_geo[i, col] = cam_geo[i - 1, col]
             i -= 1
-        cam_k[i] = k
         geo = cam_geo[i]
         geo[G_SPHERE] = a
         geo[G_SPHERE + 1] = b
         geo[G_SPHERE + 2] = c
         geo[G_SPHERE + 3] = radius
         geo[G_NEAR] = near
-        _camera_record(kinds[k], params[k], ox, oy, oz, geo)
+        geo[G_KIND] = kinds[k]
+        geo[G_INDEX] = k
+        for col in range(3):
+            geo[G_ALBEDO + col] = colours[k, col]
+        _relative_params(kinds[k], params[k], ox, oy, oz, geo[G_REL:])
         n += 1
     # a road entirely beyond fog_end (horizontally) only ever shows fully fogged ground
     n_roads = np.int64(0)
@@ -420,70 +497,52 @@ def _cull_camera(
         ex = max(roads[r, 0] - ox, 0.0, ox - roads[r, 2])
         ey = max(roads[r, 1] - oy, 0.0, oy - roads[r, 3])
         if ex * ex + ey * ey <= fog_end * fog_end:
-            cam_roads[n_roads] = r
+            for col in range(4):
+                cam_roads[n_roads, col] = roads[r, col]
             n_roads += 1
     return n, n_roads
 
 
 @njit(parallel=True, fastmath=True, cache=True)
-def _render_kernel(
-    kinds, params, colours, offsets, roads, road_offsets, ground_colour, road_colour, sky_horizon,
-    sky_zenith, fog_colour, light_dir, scalars, scene_index, cams, focal, order, out,
-):
-    """Fill ``out`` (B, H, W, 3) uint8; ``order`` is a permutation of the B * tiles tasks."""
-    n_cams, height, width = out.shape[0], out.shape[1], out.shape[2]
+def _cull_cameras(kinds, params, colours, offsets, roads, road_offsets, scalars, scene_index, cams, focal,
+                  height, width):
+    """Per camera, the primitives and roads it can see at all (bounding sphere within fog_end and the
+    frustum): ``cam_geo`` (B, N, G_WIDTH), ``cam_n`` (B,), ``cam_roads`` (B, M, 4), ``cam_nroads`` (B,)."""
+    n_cams = cams.shape[0]
     max_prims = 1
     max_roads = 1
     for s in range(offsets.shape[0] - 1):
         max_prims = max(max_prims, offsets[s + 1] - offsets[s])
         max_roads = max(max_roads, road_offsets[s + 1] - road_offsets[s])
-    cam_k = np.empty((n_cams, max_prims), np.int32)
     cam_geo = np.empty((n_cams, max_prims, G_WIDTH))
     cam_n = np.zeros(n_cams, np.int64)
-    cam_roads = np.empty((n_cams, max_roads), np.int32)
+    cam_roads = np.empty((n_cams, max_roads, 4))
     cam_nroads = np.zeros(n_cams, np.int64)
     for cam in prange(n_cams):
         s = scene_index[cam]
         cam_n[cam], cam_nroads[cam] = _cull_camera(
-            kinds, params, roads, offsets[s], offsets[s + 1], road_offsets[s], road_offsets[s + 1], cams[cam],
-            focal, 0.5 * width, 0.5 * height, scalars[s, 3], cam_k[cam], cam_geo[cam], cam_roads[cam],
+            kinds, params, colours, roads, offsets[s], offsets[s + 1], road_offsets[s], road_offsets[s + 1],
+            cams[cam], focal, 0.5 * width, 0.5 * height, scalars[s, 3], cam_geo[cam], cam_roads[cam],
         )
-    tiles_x = (width + TILE - 1) // TILE
-    n_tiles = tiles_x * ((height + TILE - 1) // TILE)
-    for task in prange(n_cams * n_tiles):
-        job = order[task]
-        cam = job // n_tiles
-        tile = job % n_tiles
-        _render_tile(kinds, colours, cam_k[cam], cam_geo[cam], cam_n[cam], roads, cam_roads[cam], cam_nroads[cam],
-                     scene_index[cam], ground_colour, road_colour, sky_horizon, sky_zenith, fog_colour, light_dir,
-                     scalars, cams[cam], focal, (tile // tiles_x) * TILE, (tile % tiles_x) * TILE, out[cam])
+    return cam_geo, cam_n, cam_roads, cam_nroads
 
 
 @njit(cache=True, fastmath=True)
-def _render_tile(
-    kinds, colours, cam_k, cam_geo, cam_n, roads, cam_roads, n_roads, s, ground_colour, road_colour,
-    sky_horizon, sky_zenith, fog_colour, light_dir, scalars, cam, focal, i0, j0, out,
-):
-    """Trace, shade and write the TILE x TILE pixels from (i0, j0) of one camera's (H, W, 3) frame.
-
-    The camera's primitives ``cam_k[:cam_n]`` / ``cam_geo[:cam_n]`` (nearest first) are culled
-    against the tile's frustum first; roads are ``cam_roads[:n_roads]``. The per-pixel code is
-    written out here rather than called: LLVM does not inline a numba call with this many (array)
-    arguments, and numba's own ``inline="always"`` version measured 1.5-2x slower.
-    """
+def _render_tile(geo, n_cam, cam_roads, n_roads, style, cam, focal, i0, j0, out):
+    """Trace, shade and write the TILE x TILE pixels from (i0, j0) of one camera's (H, W, 3) frame,
+    testing only the camera's primitive records ``geo[:n_cam]`` that meet the tile's frustum."""
     height, width = out.shape[0], out.shape[1]
     half_w = 0.5 * width
     half_h = 0.5 * height
     i1 = min(i0 + TILE, height)
     j1 = min(j0 + TILE, width)
-    local = np.empty(max(cam_n, 1), np.int32)
+    local = np.empty(max(n_cam, 1), np.int32)
     n_local = np.int64(0)
     planes = _frustum(focal, j0 - half_w, j1 - half_w, i0 - half_h, i1 - half_h)
-    for m in range(cam_n):
-        if _sphere_in_frustum(planes, cam_geo[m, 0], cam_geo[m, 1], cam_geo[m, 2], cam_geo[m, 3]):
+    for m in range(n_cam):
+        if _sphere_in_frustum(planes, geo[m, 0], geo[m, 1], geo[m, 2], geo[m, 3]):
             local[n_local] = m
             n_local += 1
-    ox, oy, oz = cam[0], cam[1], cam[2]
     for i in range(i0, i1):
         py = i + 0.5 - half_h
         for j in range(j0, j1):
@@ -492,69 +551,68 @@ def _render_tile(
             dy = focal * cam[4] + px * cam[7] - py * cam[10]
             dz = focal * cam[5] + px * cam[8] - py * cam[11]
             norm = math.sqrt(dx * dx + dy * dy + dz * dz)
-            dx /= norm
-            dy /= norm
-            dz /= norm
-            fog_start = scalars[s, 2]
-            fog_end = scalars[s, 3]
-            ambient = scalars[s, 4]
-            # nearest hit: the ground first, then primitives until none can be nearer
-            best_t = FAR
-            best_k = GROUND
-            best_m = -1
-            best_face = np.int64(0)
-            if oz > 0.0 and dz < -PARALLEL_EPS:
-                best_t = -oz / dz
-            limit = min(best_t, fog_end)
-            for n in range(n_local):
-                m = local[n]
-                if cam_geo[m, G_NEAR] > limit:
-                    break
-                k = cam_k[m]
-                t, face = _hit(kinds[k], cam_geo[m], dx, dy, dz)
-                if t < fog_end and (t < best_t or (t == best_t and k < best_k)):
-                    best_t, best_k, best_m, best_face = t, k, m, face
-                    limit = best_t
-            if best_t >= FAR:
-                sky = min(max(dz, 0.0), 1.0)
-                r = sky_horizon[s, 0] + (sky_zenith[s, 0] - sky_horizon[s, 0]) * sky
-                g = sky_horizon[s, 1] + (sky_zenith[s, 1] - sky_horizon[s, 1]) * sky
-                b = sky_horizon[s, 2] + (sky_zenith[s, 2] - sky_horizon[s, 2]) * sky
-            else:
-                fog = min(max((best_t - fog_start) / (fog_end - fog_start), 0.0), 1.0)
-                if best_m < 0:
-                    gx = ox + best_t * dx
-                    gy = oy + best_t * dy
-                    on_road = False
-                    for n in range(n_roads):
-                        q = cam_roads[n]
-                        if roads[q, 0] <= gx <= roads[q, 2] and roads[q, 1] <= gy <= roads[q, 3]:
-                            on_road = True
-                            break
-                    if on_road:
-                        r, g, b = road_colour[s, 0], road_colour[s, 1], road_colour[s, 2]
-                    else:
-                        tile = scalars[s, 0]
-                        parity = (math.floor(gx / tile) + math.floor(gy / tile)) % 2.0
-                        factor = 1.0 + scalars[s, 1] if parity == 0.0 else 1.0 - scalars[s, 1]
-                        r = ground_colour[s, 0] * factor
-                        g = ground_colour[s, 1] * factor
-                        b = ground_colour[s, 2] * factor
-                    lam = light_dir[s, 2]
-                else:
-                    nx, ny, nz = _normal(kinds[best_k], best_face, cam_geo[best_m], dx, dy, dz, best_t)
-                    r, g, b = colours[best_k, 0], colours[best_k, 1], colours[best_k, 2]
-                    lam = nx * light_dir[s, 0] + ny * light_dir[s, 1] + nz * light_dir[s, 2]
-                shade = ambient + (1.0 - ambient) * max(lam, 0.0)
-                r = r * shade
-                g = g * shade
-                b = b * shade
-                r = r + (fog_colour[s, 0] - r) * fog
-                g = g + (fog_colour[s, 1] - g) * fog
-                b = b + (fog_colour[s, 2] - b) * fog
+            r, g, b = _shade_ray(geo, local, n_local, cam_roads, n_roads, style, cam[0], cam[1], cam[2],
+                                 dx / norm, dy / norm, dz / norm)
             out[i, j, 0] = _to_u8(r)
             out[i, j, 1] = _to_u8(g)
             out[i, j, 2] = _to_u8(b)
+
+
+@njit(parallel=True, fastmath=True, cache=True)
+def _render_tiles(cam_geo, cam_n, cam_roads, cam_nroads, style, scene_index, cams, focal, order, out):
+    """Fill ``out`` (B, H, W, 3) uint8, one parallel task per tile; ``order`` permutes the tasks."""
+    n_cams, height, width = out.shape[0], out.shape[1], out.shape[2]
+    tiles_x = (width + TILE - 1) // TILE
+    n_tiles = tiles_x * ((height + TILE - 1) // TILE)
+    for task in prange(n_cams * n_tiles):
+        job = order[task]
+        cam = job // n_tiles
+        tile = job % n_tiles
+        _render_tile(cam_geo[cam], cam_n[cam], cam_roads[cam], cam_nroads[cam], style[scene_index[cam]],
+                     cams[cam], focal, (tile // tiles_x) * TILE, (tile % tiles_x) * TILE, out[cam])
+
+
+def _cuda_pixel_kernel(cam_geo, cam_n, cam_roads, cam_nroads, style, scene_index, cams, focal, local, out):
+    """CUDA kernel (compiled by :func:`_render_cuda` on first use): one thread per pixel of ``out``."""
+    pixel = cuda.grid(1)
+    height, width = out.shape[1], out.shape[2]
+    if pixel >= out.shape[0] * height * width:
+        return
+    cam = pixel // (height * width)
+    i = (pixel // width) % height
+    j = pixel % width
+    px = j + 0.5 - 0.5 * width
+    py = i + 0.5 - 0.5 * height
+    c = cams[cam]
+    dx = focal * c[3] + px * c[6] - py * c[9]
+    dy = focal * c[4] + px * c[7] - py * c[10]
+    dz = focal * c[5] + px * c[8] - py * c[11]
+    norm = math.sqrt(dx * dx + dy * dy + dz * dz)
+    r, g, b = _shade_ray(cam_geo[cam], local, cam_n[cam], cam_roads[cam], cam_nroads[cam], style[scene_index[cam]],
+                         c[0], c[1], c[2], dx / norm, dy / norm, dz / norm)
+    out[cam, i, j, 0] = _to_u8(r)
+    out[cam, i, j, 1] = _to_u8(g)
+    out[cam, i, j, 2] = _to_u8(b)
+
+
+_CUDA_KERNEL = None
+CUDA_THREADS = 128  # threads per block
+
+
+def _render_cuda(cam_geo, cam_n, cam_roads, cam_nroads, style, scene_index, cams, focal, out) -> np.ndarray:
+    """The numba.cuda path: one GPU thread per pixel over the CPU-culled per-camera records (no
+    per-tile culling; the records are sorted nearest first, so rays still stop early)."""
+    global _CUDA_KERNEL
+    if _CUDA_KERNEL is None:
+        _CUDA_KERNEL = cuda.jit(fastmath=True)(_cuda_pixel_kernel)
+    local = np.arange(max(cam_geo.shape[1], 1), dtype=np.int32)
+    d_out = cuda.device_array(out.shape, np.uint8)
+    _CUDA_KERNEL[_cdiv(out.size // 3, CUDA_THREADS), CUDA_THREADS](
+        cuda.to_device(cam_geo), cuda.to_device(cam_n), cuda.to_device(cam_roads), cuda.to_device(cam_nroads),
+        cuda.to_device(style), cuda.to_device(scene_index), cuda.to_device(cams), focal, cuda.to_device(local),
+        d_out,
+    )
+    return d_out.copy_to_host()
 
 
 def numba_threads() -> int:
