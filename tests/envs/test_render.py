@@ -4,10 +4,15 @@ behaviour checked against hand-computed colours and the camera conventions."""
 from __future__ import annotations
 
 import math
+import os
+import pickle
+import subprocess
+import sys
 
 import numpy as np
 import pytest
-from sb3_worldvln.envs.render import Renderer
+
+from sb3_worldvln.envs.render import Renderer, cuda_available
 from sb3_worldvln.envs.render_reference import reference_render
 from sb3_worldvln.envs.scene import Scene, SceneBatch, SceneBuilder
 
@@ -250,3 +255,32 @@ def test_bad_inputs_are_rejected(scene):
         Renderer(16, 16, pitch_deg=-95)
     with pytest.raises(ValueError, match="backend='opengl'"):
         Renderer(16, 16, backend="opengl")
+
+
+_CUDASIM_SCRIPT = """
+import pickle, sys
+import numpy as np
+from sb3_worldvln.envs.render import Renderer
+scene, poses, expected = pickle.load(open(sys.argv[1], "rb"))
+out = Renderer(12, 16, 90.0, -15.0, backend="cuda").render_scene(scene, poses)
+diff = np.abs(out.astype(int) - expected).max()
+assert diff <= 1, f"CUDA kernel differs from the CPU kernel by {diff}"
+"""
+
+
+def test_cuda_kernel_matches_cpu_in_the_cuda_simulator(scene, reference, tmp_path):
+    # No GPU here: numba's CUDA simulator runs the kernel (with the @njit helpers as plain Python,
+    # which the simulator needs) in a subprocess, since both switches are read at numba's import.
+    path = tmp_path / "case.pkl"
+    with open(path, "wb") as f:
+        pickle.dump((scene, POSES[[0, 4]], reference[[0, 4]]), f)
+    env = dict(os.environ, NUMBA_ENABLE_CUDASIM="1", NUMBA_DISABLE_JIT="1")
+    result = subprocess.run([sys.executable, "-c", _CUDASIM_SCRIPT, str(path)], env=env, capture_output=True,
+                            text=True, timeout=240)
+    assert result.returncode == 0, result.stderr[-2000:]
+
+
+@pytest.mark.skipif(cuda_available(), reason="a CUDA GPU is present")
+def test_cuda_backend_without_gpu_is_a_clear_error():
+    with pytest.raises(RuntimeError, match="backend='cuda' needs numba.cuda and a CUDA GPU"):
+        Renderer(16, 16, backend="cuda")
