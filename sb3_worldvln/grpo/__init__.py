@@ -2,6 +2,7 @@
 
 from sb3_worldvln.grpo.advantages import ADVANTAGE_MODES, group_advantages
 from sb3_worldvln.grpo.buffer import GroupRolloutBuffer, GroupRolloutSamples
+from sb3_worldvln.grpo.callbacks import InitFromCheckpoint
 from sb3_worldvln.grpo.grpo import GRPO
 from sb3_worldvln.grpo.loss import grpo_loss, k3_kl
 from sb3_worldvln.grpo.rewards import RewardConfig, segment_rewards, trajectory_distance
@@ -11,6 +12,7 @@ __all__ = [
     "GRPO",
     "GroupRolloutBuffer",
     "GroupRolloutSamples",
+    "InitFromCheckpoint",
     "RewardConfig",
     "grpo_loss",
     "group_advantages",
