@@ -888,3 +888,8 @@ class ParkingInstructEnv(_DrivingEnv):
             out[k] = self._to_action(accel, steering)
             self._advance_ghost(ghost, out[k])
         return out
+
+
+# Importing the module registers the ids, so "sb3_worldvln.envs.highway:worldvln/HighwayInstruct-v0"
+# works in gym.make and in SubprocVecEnv workers, which do not inherit the parent's registry.
+register_highway_envs()
