@@ -18,10 +18,11 @@ from sb3_worldvln.cli import main  # noqa: E402
 from sb3_worldvln.grpo import GRPO  # noqa: E402
 
 CONFIGS = Path(__file__).resolve().parent.parent / "zoo_configs"
-ENV_IDS = ("worldvln/UAVFlow-v0", "worldvln/IndoorUAV-v0")
+ENV_IDS = ("worldvln/UAVFlow-v0", "worldvln/IndoorUAV-v0", "worldvln/HighwayInstruct-v0", "worldvln/ParkingInstruct-v0")
 # The tiny preset's smallest env and a run of a few segments.
-TINY = ["--env", "worldvln/UAVFlow-v0", "-n", "16", "--seed", "0", "--num-threads", "1",
-        "--env-kwargs", "height:32", "width:32", "context_frames:4", "segment_len:4", "max_segments:2"]
+ENV_ARGS = ["-n", "16", "--seed", "0", "--num-threads", "1",
+            "--env-kwargs", "height:32", "width:32", "context_frames:4", "segment_len:4", "max_segments:2"]
+TINY = ["--env", "worldvln/UAVFlow-v0", *ENV_ARGS]
 TINY_PARAMS = ["n_envs:4", "policy_kwargs:dict(preset='tiny')", "n_steps:2", "batch_size:8", "n_epochs:1"]
 RUN_KEYS = {"n_envs", "n_timesteps"}  # consumed by rl_zoo3, not passed to the algorithm
 
@@ -63,16 +64,19 @@ def test_configs_name_every_env_and_only_valid_arguments(name, algo):
             assert get_class_by_name(entry["policy"]).__name__ == "WorldVLNPolicy"
 
 
-def test_grpo_train_then_enjoy_through_the_cli(tmp_path):
+@pytest.mark.parametrize("env_id", ["worldvln/UAVFlow-v0", "worldvln/HighwayInstruct-v0"])
+def test_grpo_train_then_enjoy_through_the_cli(tmp_path, env_id):
     logs = str(tmp_path / "logs")
-    assert main(["zoo", "train", "--algo", "grpo", "-conf", str(CONFIGS / "grpo.yml"), *TINY, "-f", logs,
-                 "--eval-freq", "-1", "--hyperparams", *TINY_PARAMS]) == 0
-    run = tmp_path / "logs" / "grpo" / "worldvln-UAVFlow-v0_1"
-    saved = run / "worldvln-UAVFlow-v0.zip"
-    assert saved.is_file() and (run / "worldvln-UAVFlow-v0" / "config.yml").is_file()
+    assert main(["zoo", "train", "--algo", "grpo", "-conf", str(CONFIGS / "grpo.yml"), "--env", env_id, *ENV_ARGS,
+                 "-f", logs, "--eval-freq", "-1", "--hyperparams", *TINY_PARAMS]) == 0
+    # rl_zoo3's layout, the env id's "/" written as "-".
+    name = env_id.replace("/", "-")
+    run = tmp_path / "logs" / "grpo" / f"{name}_1"
+    saved = run / f"{name}.zip"
+    assert saved.is_file() and (run / name / "config.yml").is_file()
     model = GRPO.load(saved)
     assert type(model.policy).__name__ == "WorldVLNPolicy" and model.num_timesteps >= 16
-    assert main(["zoo", "enjoy", "--algo", "grpo", "--env", "worldvln/UAVFlow-v0", "-f", logs, "--exp-id", "1",
+    assert main(["zoo", "enjoy", "--algo", "grpo", "--env", env_id, "-f", logs, "--exp-id", "1",
                  "--no-render", "-n", "3", "--num-threads", "1"]) == 0
 
 

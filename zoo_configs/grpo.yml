@@ -48,3 +48,37 @@ worldvln/IndoorUAV-v0:
   traj_weight: 0.2
   task_weight: 0.7
   ref_weight: 0.1
+
+# Instruction-conditioned highway-env tasks: (K, 2) segments (acceleration, steering), episodes of
+# at most 10 segments (DrivingConfig.max_segments).
+worldvln/HighwayInstruct-v0:
+  n_envs: 8
+  n_timesteps: !!float 1e5
+  policy: 'WorldVLNPolicy'
+  policy_kwargs: "dict(preset='small')"
+  learning_rate: lin_3e-5
+  n_steps: 10
+  group_size: 4
+  batch_size: 32
+  n_epochs: 4
+  gamma: 0.9
+  clip_range: 0.2
+  kl_coef: 0.04
+  max_grad_norm: 0.5
+  advantage_mode: 'segment'
+
+worldvln/ParkingInstruct-v0:
+  n_envs: 8
+  n_timesteps: !!float 1e5
+  policy: 'WorldVLNPolicy'
+  policy_kwargs: "dict(preset='small')"
+  learning_rate: lin_3e-5
+  n_steps: 10
+  group_size: 4
+  batch_size: 32
+  n_epochs: 4
+  gamma: 0.9
+  clip_range: 0.2
+  kl_coef: 0.04
+  max_grad_norm: 0.5
+  advantage_mode: 'segment'
