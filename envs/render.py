@@ -19,11 +19,18 @@ Image model (every backend and both references implement exactly this):
   Rays that hit nothing get the sky: ``horizon + (zenith - horizon) * clip(d_z, 0, 1)``.
 * uint8 conversion: ``int(clip(c, 0, 1) * 255 + 0.5)``.
 
-Backends: ``"numba"`` (the default, ``"auto"``) is one fused parallel kernel: per camera it culls the
-primitives against the frustum and the fog distance, then splits the image into 8 x 8 pixel tiles,
-culls again per tile and traces, shades and writes each pixel. ``"numpy"`` is the plain vectorised
-reference (:func:`~sb3_worldvln.envs.render_reference.render_numpy`), kept as the speed baseline.
-``"cuda"`` runs the same per-pixel code as a numba.cuda kernel where a CUDA GPU is present.
+Backends: ``"numba"`` (the default, ``"auto"``) runs two parallel numba kernels: the first culls,
+per camera, the primitives against the frustum and the fog distance and stores the survivors nearest
+first with their parameters relative to the camera; the second is the fused pixel kernel: one task
+per 8 x 8 pixel tile culls again against the tile's frustum, then generates, traces and shades each
+ray and writes the uint8 pixel. A ray stops testing primitives once the nearest possible hit of the
+next one is beyond its current hit. ``"numpy"`` is the plain vectorised reference
+(:func:`~sb3_worldvln.envs.render_reference.render_numpy`), kept as the speed baseline. ``"cuda"``
+runs the same per-ray code (:func:`_shade_ray`) as a numba.cuda kernel, one thread per pixel, after
+the same per-camera culling on the CPU.
+
+Cold start: numba compiles the kernels on first use (about 8 s of CPU on this machine) and caches
+them next to this file (``cache=True``); later processes load them in well under a second.
 """
 
 from __future__ import annotations
