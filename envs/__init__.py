@@ -7,6 +7,7 @@ imported until an env is made). This package never imports the model: environmen
 import gymnasium as gym
 
 from sb3_worldvln.envs.config import EnvConfig
+from sb3_worldvln.envs.highway import HIGHWAY_IDS, register_highway_envs
 
 # env id -> constructor kwargs of AerialVLNEnv / AerialVLNVecEnv
 AERIAL_VLN_IDS: dict[str, dict] = {
@@ -23,5 +24,6 @@ def register_envs() -> None:
 
 
 register_envs()
+register_highway_envs()
 
-__all__ = ["AERIAL_VLN_IDS", "EnvConfig", "register_envs"]
+__all__ = ["AERIAL_VLN_IDS", "HIGHWAY_IDS", "EnvConfig", "register_envs"]
