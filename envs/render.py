@@ -35,6 +35,9 @@ them next to this file (``cache=True``); later processes load them in well under
 
 from __future__ import annotations
 
+import contextlib
+import ctypes
+import importlib.metadata
 import math
 
 import numba
@@ -54,6 +57,31 @@ from sb3_worldvln.envs.scene import PRIM_BOX, PRIM_CYLINDER, PRIM_DISC, PRIM_SPH
 
 BACKENDS = ("auto", "numba", "numpy", "cuda")
 TILE = 8  # pixels: side of the square tiles the numba kernel culls primitives for
+
+
+def _load_tbb() -> None:
+    """Make numba's TBB threading layer loadable where the ``tbb`` pip package is installed.
+
+    Measured on a busy 2-core machine: with numba's OpenMP layer a parallel call waits for a worker
+    thread that the OS has descheduled (a 1-frame render took ~35 ms instead of ~0.4 ms); TBB's work
+    stealing lets the calling thread finish the work alone. numba picks TBB first when it can load
+    libtbb, but pip's wheel puts the library outside the loader's search path, so it is loaded here
+    by path. Without the package, or once numba has chosen a layer, nothing changes.
+    """
+    if numba.config.THREADING_LAYER not in ("default", "tbb", "safe"):
+        return
+    try:
+        files = importlib.metadata.distribution("tbb").files or []
+    except importlib.metadata.PackageNotFoundError:
+        return
+    for file in files:
+        if file.name == "libtbb.so.12" and file.locate().exists():
+            with contextlib.suppress(OSError):  # an unloadable libtbb: numba falls back to OpenMP
+                ctypes.CDLL(str(file.locate()), mode=ctypes.RTLD_GLOBAL)
+            return
+
+
+_load_tbb()
 
 
 class Renderer:
