@@ -52,10 +52,11 @@ class SFTConfig:
     :param preset: model preset (``tiny``, ``small``, ``base``); ``model_overrides`` any config field.
     :param minutes: total wall-clock budget of all phases, minutes (evaluation time excluded).
     :param tokenizer_share, teacher_share, align_share: shares of ``minutes`` for those phases; the
-        main phase gets the rest (the cache phase runs to completion, its time counts in the main share).
+        main phase gets the rest, less the time the cache phase took (it always runs to completion).
     :param teacher: run the teacher and alignment phases.
     :param max_steps: optional step limit per phase name (tests; a phase stops at whichever comes first).
-    :param batch_size: samples per step (tokenizer: clips of K + 1 frames).
+    :param batch_size: samples per step of the teacher, alignment and main phases.
+    :param tokenizer_batch_size: clips of K + 1 frames per tokenizer step.
     :param lr, weight_decay, grad_clip: AdamW and gradient norm clipping.
     :param wm_weight, act_weight: weights of L_wm and L_act in the main phase.
     :param decoder_latents: ``"gt"``, ``"predicted"`` or ``"both"`` (see module docstring).
@@ -77,6 +78,7 @@ class SFTConfig:
     teacher: bool = False
     max_steps: dict = field(default_factory=dict)
     batch_size: int = 32
+    tokenizer_batch_size: int = 8
     lr: float = 5e-4
     weight_decay: float = 0.01
     grad_clip: float = 1.0
@@ -105,7 +107,7 @@ class SFTConfig:
             raise ValueError(f"max_steps names unknown phases {sorted(unknown)}; valid: {PHASES}")
         if self.decoder_latents not in DECODER_LATENTS:
             raise ValueError(f"decoder_latents={self.decoder_latents!r} is not valid; choose one of {DECODER_LATENTS}")
-        for name in ("batch_size", "log_every"):
+        for name in ("batch_size", "tokenizer_batch_size", "log_every"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name}={getattr(self, name)} must be >= 1")
         for name in ("lr", "grad_clip", "checkpoint_minutes"):
@@ -243,6 +245,8 @@ class Trainer:
         from tqdm.auto import tqdm
 
         budget = self.config.phase_seconds(phase)
+        if phase == "main":
+            budget -= self.state["phase_stats"].get("cache", {}).get("seconds", 0.0)
         max_steps = self.config.max_steps.get(phase)
         if budget <= 0 or max_steps == 0:
             return
@@ -275,14 +279,15 @@ class Trainer:
         nn.utils.clip_grad_norm_(list(params), self.config.grad_clip)
         opt.step()
 
-    def _sample(self) -> np.ndarray:
-        return self.rng.integers(0, len(self.data), self.config.batch_size)
+    def _sample(self, n: int | None = None) -> np.ndarray:
+        return self.rng.integers(0, len(self.data), n or self.config.batch_size)
 
     # ---------------------------------------------------------------------------------- phases
     def _phase_tokenizer(self) -> None:
         self.tokenizer.requires_grad_(True)
         try:
-            self._loop("tokenizer", lambda: self.tokenizer_step(self._sample()), self.config.batch_size)
+            self._loop("tokenizer", lambda: self.tokenizer_step(self._sample(self.config.tokenizer_batch_size)),
+                       self.config.tokenizer_batch_size)
         finally:
             self.tokenizer.requires_grad_(False)  # frozen from here on, as the paper freezes its VAE
 

@@ -1,0 +1,137 @@
+"""Imagination probe (``sb3-worldvln imagine``): what the world model predicts, next to what happened.
+
+The policy flies one episode. At every decision segment the world model's predicted latent (the one
+the action decoder read) is decoded back to K frames by the tokenizer's decoder; the segment is then
+executed and its K real frames rendered. Outputs, the paper's latent-prediction probe:
+
+* ``imagine_<suite>_<split>_<id>.png``: one block per segment, real frames above, imagined below.
+* ``imagine_<suite>_<split>_<id>.gif``: the episode frame by frame, real above imagined.
+* the per-segment mean squared error between imagined and real frames (pixels in [0, 1]).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+
+import numpy as np
+import torch
+
+from sb3_worldvln.envs.config import EnvConfig
+from sb3_worldvln.envs.core import SimulatorCore
+from sb3_worldvln.evaluation import SUITE_ALIASES
+
+
+def env_config_for(model) -> dict:
+    """EnvConfig fields implied by a model's spaces (frame size, history length, K)."""
+    frames = model.observation_space["frames"].shape
+    return dict(height=int(frames[1]), width=int(frames[2]), context_frames=int(frames[0]) - 1,
+                segment_len=int(model.action_space.shape[0]))
+
+
+@torch.no_grad()
+def imagine_episode(model, suite: str, episode_id: int, split: str = "test", instructions: str = "fixed",
+                    **env_config) -> dict:
+    """Fly ``model`` (an SB3 model with a :class:`WorldVLNPolicy`) on one episode, deterministically.
+
+    :return: ``real`` and ``imagined`` (n_segments, K, H, W, 3) uint8, ``mse`` (n_segments,) float,
+        ``instruction`` (text), ``success`` (bool) and ``metrics``.
+    """
+    suite = SUITE_ALIASES[suite]
+    config = EnvConfig.from_kwargs(suite=suite, **{**env_config_for(model), **env_config})
+    core = SimulatorCore(config, 1, split=split, instructions=instructions)
+    infos = core.reset_slots([0], [np.random.default_rng(0)], [{"episode_id": int(episode_id)}])
+    policy = model.policy
+    policy.set_training_mode(False)
+    tokenizer = policy.extractor.tokenizer
+    real, imagined = [], []
+    while True:
+        obs, _ = policy.obs_to_tensor(core.observations())
+        sample = policy.sample_segment(obs, deterministic=True)
+        frames = tokenizer.decode(sample.latent, first_frame=False)  # (1, K, 3, H, W) in [0, 1]
+        imagined.append((frames[0].permute(0, 2, 3, 1).clamp(0, 1).numpy() * 255).round().astype(np.uint8))
+        _, terminated, truncated, infos = core.step(core.check_actions(sample.actions.numpy()))
+        real.append(core.frames[0, -config.segment_len:].copy())
+        if terminated[0] or truncated[0]:
+            break
+    real_a, imagined_a = np.stack(real), np.stack(imagined)
+    mse = ((real_a / 255.0 - imagined_a / 255.0) ** 2).mean(axis=(1, 2, 3, 4))
+    return {"real": real_a, "imagined": imagined_a, "mse": mse, "instruction": infos[0]["instruction_text"],
+            "success": bool(infos[0]["success"]), "metrics": infos[0]["metrics"]}
+
+
+def strip_image(real: np.ndarray, imagined: np.ndarray, scale: int = 1, gap: int = 2) -> np.ndarray:
+    """(S, K, H, W, 3) real and imagined -> one picture: per segment a row of real frames above a row
+    of imagined ones, segments top to bottom, ``gap`` white pixels between blocks."""
+    s, k, h, w, _ = real.shape
+    block_h = 2 * h + gap
+    out = np.full((s * block_h + (s - 1) * gap, k * w + (k - 1) * gap, 3), 255, np.uint8)
+    for i in range(s):
+        for j in range(k):
+            x = j * (w + gap)
+            y = i * (block_h + gap)
+            out[y : y + h, x : x + w] = real[i, j]
+            out[y + h + gap : y + 2 * h + gap, x : x + w] = imagined[i, j]
+    return _upscale(out, scale)
+
+
+def gif_frames(real: np.ndarray, imagined: np.ndarray, scale: int = 1, gap: int = 2) -> list[np.ndarray]:
+    """One picture per time step, real above imagined."""
+    h = real.shape[2]
+    frames = []
+    for r, m in zip(real.reshape(-1, *real.shape[2:]), imagined.reshape(-1, *imagined.shape[2:])):
+        out = np.full((2 * h + gap, r.shape[1], 3), 255, np.uint8)
+        out[:h], out[h + gap :] = r, m
+        frames.append(_upscale(out, scale))
+    return frames
+
+
+def _upscale(image: np.ndarray, scale: int) -> np.ndarray:
+    return image if scale == 1 else image.repeat(scale, 0).repeat(scale, 1)
+
+
+def write_probe(result: dict, out_dir: str | os.PathLike, stem: str, scale: int = 2, fps: int = 8) -> dict:
+    """Write the strip PNG, the GIF and a JSON summary; returns their paths."""
+    import imageio.v2 as imageio
+
+    os.makedirs(out_dir, exist_ok=True)
+    paths = {ext: os.path.join(out_dir, f"{stem}.{ext}") for ext in ("png", "gif", "json")}
+    imageio.imwrite(paths["png"], strip_image(result["real"], result["imagined"], scale))
+    imageio.mimsave(paths["gif"], gif_frames(result["real"], result["imagined"], scale), duration=1.0 / fps, loop=0)
+    summary = {"instruction": result["instruction"], "success": result["success"],
+               "mse_per_segment": [float(x) for x in result["mse"]],
+               "metrics": {k: float(v) for k, v in result["metrics"].items()}}
+    with open(paths["json"], "w") as f:
+        json.dump(summary, f, indent=1)
+    return paths
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--model", required=True, help="a stage-1 (or PPO / GRPO) model zip with a WorldVLNPolicy")
+    parser.add_argument("--suite", default="uavflow", choices=sorted(SUITE_ALIASES))
+    parser.add_argument("--episode-id", type=int, default=0)
+    parser.add_argument("--split", default="test", choices=("train", "val", "test"))
+    parser.add_argument("--instructions", default="fixed", help="fixed, open or a user phrasing file")
+    parser.add_argument("--out", required=True, help="output folder")
+    parser.add_argument("--scale", type=int, default=2, help="pixel upscaling of the pictures")
+
+
+def run(args: argparse.Namespace) -> int:
+    from stable_baselines3 import PPO
+
+    from sb3_worldvln import GRPO
+
+    try:
+        model = PPO.load(args.model, device="cpu")
+    except (KeyError, ValueError, TypeError):  # a GRPO zip (it also saves the reference policy)
+        model = GRPO.load(args.model, device="cpu")
+    result = imagine_episode(model, args.suite, args.episode_id, args.split, args.instructions)
+    stem = f"imagine_{SUITE_ALIASES[args.suite]}_{args.split}_{args.episode_id}"
+    paths = write_probe(result, args.out, stem, args.scale)
+    print(f"instruction: {result['instruction']}")
+    print(f"success: {result['success']}  segments: {len(result['mse'])}  imagined-vs-real MSE per segment: "
+          + " ".join(f"{x:.4f}" for x in result["mse"]))
+    for ext, path in paths.items():
+        print(f"{ext}: {path}")
+    return 0

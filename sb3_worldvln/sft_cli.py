@@ -1,0 +1,70 @@
+"""``sb3-worldvln sft``: collect oracle demonstrations (resumable), then run stage-1 training.
+
+Example (the CPU default preset, 10 minutes of training, a final 100-episode validation)::
+
+    sb3-worldvln sft --suite uavflow --out runs/sft --episodes 2000 --minutes 10 --preset small
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+
+from sb3_worldvln.evaluation import SUITE_ALIASES
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--suite", default="uavflow", choices=sorted(SUITE_ALIASES))
+    parser.add_argument("--out", required=True, help="run folder: demos/, checkpoint.pt, tokens.npz, tb/, model.zip")
+    parser.add_argument("--demos", default=None, help="demonstration folder (default OUT/demos)")
+    parser.add_argument("--episodes", type=int, default=2000, help="oracle demonstration episodes (train split)")
+    parser.add_argument("--n-envs", type=int, default=32, help="episodes simulated side by side while collecting")
+    parser.add_argument("--noise-prob", type=float, default=0.0,
+                        help="DAgger-style: share of segments executing a perturbed action (labels stay expert)")
+    parser.add_argument("--height", type=int, default=64)
+    parser.add_argument("--width", type=int, default=64)
+    parser.add_argument("--minutes", type=float, default=10.0, help="training wall-clock budget (all phases)")
+    parser.add_argument("--preset", default="small", choices=("tiny", "small", "base"))
+    parser.add_argument("--batch-size", type=int, default=32)
+    parser.add_argument("--lr", type=float, default=5e-4)
+    parser.add_argument("--decoder-latents", default="predicted", choices=("gt", "predicted", "both"),
+                        help="what the action decoder trains on: ground-truth or the world model's predicted latents")
+    parser.add_argument("--no-predicted-grad", action="store_true",
+                        help="L_act on predicted latents does not train the world model")
+    parser.add_argument("--teacher", action="store_true", help="teacher + alignment phases (paper appendix)")
+    parser.add_argument("--eval-every", type=float, default=0.0, help="validation SR every N minutes (0: never)")
+    parser.add_argument("--eval-episodes", type=int, default=40, help="episodes per periodic validation")
+    parser.add_argument("--final-eval", type=int, default=100, help="validation episodes at the end (0: none)")
+    parser.add_argument("--checkpoint-minutes", type=float, default=5.0)
+    parser.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt")
+    parser.add_argument("--seed", type=int, default=0)
+
+
+def run(args: argparse.Namespace) -> int:
+    from sb3_worldvln.sft import SFTConfig, Trainer, collect_demonstrations
+    from sb3_worldvln.sft.data import DemoData
+
+    demos = args.demos or os.path.join(args.out, "demos")
+    manifest = collect_demonstrations(args.suite, demos, args.episodes, seed=args.seed, n_envs=args.n_envs,
+                                      noise_prob=args.noise_prob, height=args.height, width=args.width)
+    print(f"[sft] demonstrations: {manifest['episodes']} episodes, {manifest['samples']} segments in {demos}")
+    config = SFTConfig(
+        preset=args.preset, minutes=args.minutes, batch_size=args.batch_size, lr=args.lr,
+        decoder_latents=args.decoder_latents, predicted_grad=not args.no_predicted_grad, teacher=args.teacher,
+        eval_every_minutes=args.eval_every, eval_episodes=args.eval_episodes, final_eval_episodes=args.final_eval,
+        checkpoint_minutes=args.checkpoint_minutes, seed=args.seed,
+    )
+    trainer = Trainer(DemoData(demos), args.out, config)
+    trainer.run(resume=args.resume)
+    report = trainer.report
+    for phase, stats in report["phases"].items():
+        print(f"[sft] {phase}: {stats['steps']} steps, {stats['seconds']:.0f} s")
+    if report["main_samples_per_s"]:
+        print(f"[sft] main phase: {report['main_samples_per_s']:.1f} samples/s; "
+              f"peak RSS {report['peak_rss_mb']:.0f} MB")
+    if report["history"]:
+        last = report["history"][-1]
+        print(f"[sft] final {last['split']} SR {last['sr']:.1f}% over {last['episodes']} episodes "
+              f"(NE {last['ne']:.2f} m)")
+    print(f"[sft] model: {os.path.join(args.out, 'model.zip')}")
+    return 0
