@@ -10,7 +10,7 @@ Image model (every backend and both references implement exactly this):
   boxes) and single-sided horizontal discs seen from above, drawn ``DISC_LIFT`` above their z so a
   pad lying on the ground wins over it. The nearest hit further than ``T_MIN`` wins.
 * Primitives are clipped at ``fog_end`` (they would be fully fogged there anyway); the ground is not.
-  This is what makes per-camera culling exact: a primitive whose bounding sphere lies beyond
+  This is what makes per-camera culling exact: a primitive whose bounding box lies beyond
   ``fog_end`` or outside the view frustum cannot change a pixel.
 * Colour: albedo (primitive colour; on the ground the road colour inside a road rectangle, else the
   ground colour times ``1 + contrast`` or ``1 - contrast`` on a checker of ``ground_tile`` metres)
@@ -204,15 +204,15 @@ S_GROUND, S_ROAD, S_HORIZON, S_ZENITH, S_FOG, S_LIGHT = 0, 3, 6, 9, 12, 15
 S_TILE, S_CONTRAST, S_FOG_START, S_FOG_END, S_AMBIENT, STYLE_WIDTH = 18, 19, 20, 21, 22, 23
 
 # Columns of the per-camera primitive records ``cam_geo`` (B, max primitives, G_WIDTH) float64:
-# the bounding sphere in camera coordinates (right, up, forward, radius); the nearest distance any
-# hit can have; the kind; the primitive's index in the batch (ties go to the lower index, as in the
-# references); the albedo; then the parameters made relative to the camera origin, so that each ray
-# test starts from precomputed differences:
+# the axis-aligned bounding box (centre minus the camera origin, half extents); the nearest distance
+# any hit can have (the distance to that box); the kind; the primitive's index in the batch (ties go
+# to the lower index, as in the references); the albedo; then the parameters made relative to the
+# camera origin, so that each ray test starts from precomputed differences:
 #   box:      lo_x, lo_y, lo_z, hi_x, hi_y, hi_z (minus the origin)
 #   cylinder: ox - cx, oy - cy, (ox - cx)^2 + (oy - cy)^2 - r^2, z0 - oz, z1 - oz, r^2, r
 #   sphere:   ox - cx, oy - cy, oz - cz, |o - c|^2 - r^2, r
 #   disc:     z + DISC_LIFT - oz, ox - cx, oy - cy, r^2
-G_SPHERE, G_NEAR, G_KIND, G_INDEX, G_ALBEDO, G_REL, G_WIDTH = 0, 4, 5, 6, 7, 10, 17
+G_BOX, G_NEAR, G_KIND, G_INDEX, G_ALBEDO, G_REL, G_WIDTH = 0, 6, 7, 8, 9, 12, 19
 GROUND = float(1 << 30)  # "primitive index" of the ground: primitives win ties with it
 
 
@@ -222,17 +222,17 @@ GROUND = float(1 << 30)  # "primitive index" of the ground: primitives win ties 
 
 
 @njit(cache=True, fastmath=True)
-def _bounding_sphere(kind, q):
-    """(centre x, y, z, radius) of one primitive's bounding sphere."""
+def _bounding_box(kind, q):
+    """(centre x, y, z, half extent x, y, z) of one primitive's axis-aligned bounding box."""
     x, y, z = float(q[0]), float(q[1]), float(q[2])
     if kind == PRIM_BOX:
-        return x, y, z, math.sqrt(float(q[3]) ** 2 + float(q[4]) ** 2 + float(q[5]) ** 2)
+        return x, y, z, float(q[3]), float(q[4]), float(q[5])
     if kind == PRIM_CYLINDER:
         hz = 0.5 * (float(q[3]) - z)
-        return x, y, z + hz, math.sqrt(float(q[4]) ** 2 + hz * hz)
+        return x, y, z + hz, float(q[4]), float(q[4]), hz
     if kind == PRIM_DISC:
-        return x, y, z + DISC_LIFT, float(q[3])
-    return x, y, z, float(q[3])
+        return x, y, z + DISC_LIFT, float(q[3]), float(q[3]), 0.0
+    return x, y, z, float(q[3]), float(q[3]), float(q[3])
 
 
 @njit(cache=True, fastmath=True)
@@ -464,26 +464,30 @@ def _shade_ray(geo, local, n_local, cam_roads, n_roads, style, ox, oy, oz, dx, d
 
 
 @njit(cache=True, fastmath=True)
-def _frustum(focal, px_left, px_right, py_top, py_bottom):
-    """Unit inward normals, in camera coordinates (right, up, forward), of the four planes bounding
-    the rays through the pixel-plane rectangle [px_left, px_right] x [py_top, py_bottom] (v down):
-    (4, 3) float64, one plane per row."""
+def _frustum(cam, focal, px_left, px_right, py_top, py_bottom):
+    """Unit inward normals, in world coordinates, of the four planes through the camera origin that
+    bound the rays through the pixel-plane rectangle [px_left, px_right] x [py_top, py_bottom]
+    (v down): (4, 3) float64, one plane per row."""
     planes = np.empty((4, 3))
+    # (right, up, forward) components of each plane's normal
     for p, (a, b, c) in enumerate(((focal, 0.0, -px_left), (-focal, 0.0, px_right), (0.0, -focal, -py_top),
                                    (0.0, focal, py_bottom))):
         inv = 1.0 / math.sqrt(a * a + b * b + c * c)
-        planes[p, 0] = a * inv
-        planes[p, 1] = b * inv
-        planes[p, 2] = c * inv
+        for axis in range(3):
+            planes[p, axis] = (a * cam[6 + axis] + b * cam[9 + axis] + c * cam[3 + axis]) * inv
     return planes
 
 
 @njit(cache=True, fastmath=True)
-def _sphere_in_frustum(planes, a, b, c, radius):
-    """Whether a sphere at camera coordinates (a, b, c) with ``radius`` meets the :func:`_frustum`
-    (side planes have no up component, top and bottom planes no right component)."""
-    return (planes[0, 0] * a + planes[0, 2] * c >= -radius and planes[1, 0] * a + planes[1, 2] * c >= -radius
-            and planes[2, 1] * b + planes[2, 2] * c >= -radius and planes[3, 1] * b + planes[3, 2] * c >= -radius)
+def _box_in_frustum(planes, vx, vy, vz, hx, hy, hz):
+    """Whether the box centred (vx, vy, vz) from the camera origin with half extents (hx, hy, hz) is
+    on the inner side of all four :func:`_frustum` planes (conservative: may keep a box that only
+    straddles the planes' corners)."""
+    for p in range(4):
+        nx, ny, nz = planes[p, 0], planes[p, 1], planes[p, 2]
+        if nx * vx + ny * vy + nz * vz + abs(nx) * hx + abs(ny) * hy + abs(nz) * hz < 0.0:
+            return False
+    return True
 
 
 @njit(cache=True, fastmath=True)
@@ -495,18 +499,19 @@ def _cull_camera(
     first, and ``cam_roads`` with the road rectangles ``road_first:road_last`` it can see; returns
     both counts."""
     ox, oy, oz = cam[0], cam[1], cam[2]
-    planes = _frustum(focal, -half_w, half_w, -half_h, half_h)
+    planes = _frustum(cam, focal, -half_w, half_w, -half_h, half_h)
     n = np.int64(0)  # not a literal 0: keeps numba from compiling callees for a Literal[int] too
     for k in range(first, last):
-        cx, cy, cz, radius = _bounding_sphere(kinds[k], params[k])
+        cx, cy, cz, hx, hy, hz = _bounding_box(kinds[k], params[k])
         vx, vy, vz = cx - ox, cy - oy, cz - oz
-        near = math.sqrt(vx * vx + vy * vy + vz * vz) - radius
-        if near > fog_end:
-            continue
-        a = vx * cam[6] + vy * cam[7] + vz * cam[8]
-        b = vx * cam[9] + vy * cam[10] + vz * cam[11]
-        c = vx * cam[3] + vy * cam[4] + vz * cam[5]
-        if not _sphere_in_frustum(planes, a, b, c, radius):
+        ex = abs(vx) - hx
+        ey = abs(vy) - hy
+        ez = abs(vz) - hz
+        ex = ex if ex > 0.0 else 0.0
+        ey = ey if ey > 0.0 else 0.0
+        ez = ez if ez > 0.0 else 0.0
+        near = math.sqrt(ex * ex + ey * ey + ez * ez)
+        if near > fog_end or not _box_in_frustum(planes, vx, vy, vz, hx, hy, hz):
             continue
         # insertion sort by nearest distance (tens of primitives: cheaper than argsort + gather)
         i = n
@@ -515,10 +520,12 @@ def _cull_camera(
                 cam_geo[i, col] = cam_geo[i - 1, col]
             i -= 1
         geo = cam_geo[i]
-        geo[G_SPHERE] = a
-        geo[G_SPHERE + 1] = b
-        geo[G_SPHERE + 2] = c
-        geo[G_SPHERE + 3] = radius
+        geo[G_BOX] = vx
+        geo[G_BOX + 1] = vy
+        geo[G_BOX + 2] = vz
+        geo[G_BOX + 3] = hx
+        geo[G_BOX + 4] = hy
+        geo[G_BOX + 5] = hz
         geo[G_NEAR] = near
         geo[G_KIND] = kinds[k]
         geo[G_INDEX] = k
@@ -541,7 +548,7 @@ def _cull_camera(
 @njit(parallel=True, fastmath=True, cache=True)
 def _cull_cameras(kinds, params, colours, offsets, roads, road_offsets, scalars, scene_index, cams, focal,
                   height, width):
-    """Per camera, the primitives and roads it can see at all (bounding sphere within fog_end and the
+    """Per camera, the primitives and roads it can see at all (bounding box within fog_end and the
     frustum): ``cam_geo`` (B, N, G_WIDTH), ``cam_n`` (B,), ``cam_roads`` (B, M, 4), ``cam_nroads`` (B,)."""
     n_cams = cams.shape[0]
     max_prims = 1
@@ -573,9 +580,9 @@ def _render_tile(geo, n_cam, cam_roads, n_roads, style, cam, focal, i0, j0, out)
     j1 = min(j0 + TILE, width)
     local = np.empty(max(n_cam, 1), np.int32)
     n_local = np.int64(0)
-    planes = _frustum(focal, j0 - half_w, j1 - half_w, i0 - half_h, i1 - half_h)
+    planes = _frustum(cam, focal, j0 - half_w, j1 - half_w, i0 - half_h, i1 - half_h)
     for m in range(n_cam):
-        if _sphere_in_frustum(planes, geo[m, 0], geo[m, 1], geo[m, 2], geo[m, 3]):
+        if _box_in_frustum(planes, geo[m, 0], geo[m, 1], geo[m, 2], geo[m, 3], geo[m, 4], geo[m, 5]):
             local[n_local] = m
             n_local += 1
     for i in range(i0, i1):
