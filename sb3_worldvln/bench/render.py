@@ -2,8 +2,9 @@
 
 Records (one per resolution and batch size): ``resolution`` [H, W], ``batch``, ``backend``,
 ``frames_per_s``, ``reference_frames_per_s`` (the vectorised numpy renderer), ``speedup``,
-``primitives``, ``scene`` (which scene was drawn), ``threads`` and ``first_call_s`` (the first call
-in this process: JIT compilation, or loading numba's on-disk cache).
+``primitives``, ``scene`` (which scene was drawn), ``threads``, ``threading_layer`` (numba's: "tbb"
+copes far better than "omp" with a machine whose cores are busy with other work) and ``first_call_s``
+(the first call in this process: JIT compilation, or loading numba's on-disk cache).
 """
 
 from __future__ import annotations
@@ -47,6 +48,8 @@ def benchmark_poses(scene, n: int, seed: int) -> np.ndarray:
 
 
 def run(args: argparse.Namespace) -> int:
+    import numba
+
     from sb3_worldvln.envs.render import Renderer, numba_threads
 
     resolutions = [tuple(int(v) for v in r.lower().split("x")) for r in args.resolutions.split(",")]
@@ -73,6 +76,7 @@ def run(args: argparse.Namespace) -> int:
                 "primitives": scene.num_primitives,
                 "scene": scene_name,
                 "threads": numba_threads(),
+                "threading_layer": numba.threading_layer(),
                 "first_call_s": first_call_s,
             })
             ref_text = f"{ref_rate:,.0f}" if ref_rate else "-"
