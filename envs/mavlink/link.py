@@ -279,13 +279,29 @@ class MAVLinkLink:
 
         :raises CommandError: refused, not acknowledged, or not confirmed within ``timeout_s``.
         """
-        self.command_ok(mavlink.MAV_CMD_DO_SET_MODE, modes.set_mode_params(self.state.flavour, name),
-                        what=f"mode {name}")
-        self.wait_for(lambda s: s.mode == name, timeout_s, f"HEARTBEAT confirming mode {name}")
+        self._command_confirmed(mavlink.MAV_CMD_DO_SET_MODE, modes.set_mode_params(self.state.flavour, name),
+                                lambda s: s.mode == name, timeout_s, f"mode {name}")
 
     def arm(self, timeout_s: float = 3.0) -> None:
-        self.command_ok(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, (1.0,), what="arming")
-        self.wait_for(lambda s: s.armed, timeout_s, "HEARTBEAT confirming armed")
+        self._command_confirmed(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, (1.0,), lambda s: s.armed, timeout_s,
+                                "arming")
+
+    def _command_confirmed(self, command: int, params: tuple, confirmed: Callable[[VehicleState], bool],
+                           timeout_s: float, what: str) -> None:
+        """Send ``command`` until HEARTBEAT shows its effect: on a lossy link the ACK can arrive while
+        the vehicle falls back (or the heartbeats that would show it are lost), so re-sending within
+        the time budget is what a ground station does too."""
+        deadline = time.monotonic() + timeout_s
+        attempts = max(1, self.config.command_retries)
+        for attempt in range(attempts):
+            self.command_ok(command, params, what=what)
+            remaining = deadline - time.monotonic()
+            try:
+                self.wait_for(confirmed, max(0.1, remaining / (attempts - attempt)), f"HEARTBEAT confirming {what}")
+                return
+            except CommandError:
+                if attempt == attempts - 1:
+                    raise
 
     def wait_for(self, predicate: Callable[[VehicleState], bool], timeout_s: float,
                  what: str) -> VehicleState:
