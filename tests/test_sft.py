@@ -161,12 +161,12 @@ def test_checkpoint_resume_continues_the_step_count(demos, tmp_path):
     for key, value in second.policy.state_dict().items():
         torch.testing.assert_close(value, saved[key])
     assert second.optimizers["main"].state_dict()["state"]  # Adam moments came back
-    # A finished run resumed with a larger main budget: it re-enters the main phase at step 3.
-    second.state["phase"] = "main"
-    second.state["step"] = 3
-    second.run(resume=False)
-    assert second.state["phase_stats"]["main"]["steps"] == 5
-    assert second.state["total_steps"] == 2 + 2 + 2 + 5
+    # A finished run resumed with a larger main budget trains on from main step 3, nothing else again.
+    third = Trainer(DemoData(demos), tmp_path, more, progress=False)
+    third.run(resume=True)
+    assert third.state["phase_stats"]["main"]["steps"] == 5
+    assert third.state["phase_stats"]["tokenizer"]["steps"] == 2
+    assert third.state["total_steps"] == 2 + 2 + 2 + 5
 
 
 def test_resume_mid_run_restarts_where_it_stopped(demos, tmp_path):
@@ -200,3 +200,15 @@ def test_saved_zip_loads_in_ppo_and_starts_grpo_and_predicts_the_same(demos, tmp
     ref = fresh.ref_policy.state_dict()
     for key, value in fresh.policy.state_dict().items():
         torch.testing.assert_close(ref[key], value)
+
+
+def test_sft_command_collects_trains_and_reports_val_sr(tmp_path, capsys):
+    from sb3_worldvln.cli import main
+
+    argv = ["sft", "--out", str(tmp_path), "--episodes", "4", "--n-envs", "4", "--height", "32", "--width", "32",
+            "--preset", "tiny", "--minutes", "0.05", "--batch-size", "4", "--final-eval", "2"]
+    assert main(argv) == 0
+    out = capsys.readouterr().out
+    assert "demonstrations: 4 episodes" in out and "final val SR" in out
+    assert PPO.load(tmp_path / MODEL_ZIP, device="cpu").policy.config.height == 32
+    assert main([*argv, "--resume"]) == 0  # a finished run resumes to the same end

@@ -225,6 +225,10 @@ class Trainer:
 
         if resume:
             self.load_checkpoint()
+        if self.state["phase"] == "done":
+            # A finished run continues its main phase: with a larger budget it trains on, else it only
+            # evaluates and saves again. The main phase's step and elapsed time are still in the state.
+            self.state["phase"] = "main"
         self.writer = SummaryWriter(os.path.join(self.out_dir, "tb"))
         self._last_checkpoint = time.perf_counter()
         try:
