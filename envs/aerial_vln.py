@@ -8,7 +8,8 @@ import gymnasium as gym
 import numpy as np
 
 from sb3_worldvln.envs.config import EnvConfig
-from sb3_worldvln.envs.core import SimulatorCore, action_space, observation_space
+from sb3_worldvln.envs.core import SimulatorCore
+from sb3_worldvln.envs.spaces import action_space, observation_space
 from sb3_worldvln.envs.topdown import render_overview
 
 

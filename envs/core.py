@@ -10,7 +10,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from gymnasium import spaces
 
 from sb3_worldvln.envs import metrics
 from sb3_worldvln.envs.config import SPLITS, EnvConfig
@@ -19,27 +18,12 @@ from sb3_worldvln.envs.instructions import InstructionGrammar
 from sb3_worldvln.envs.oracle import Oracle
 from sb3_worldvln.envs.render import Renderer
 from sb3_worldvln.envs.scene import SceneBatch
+from sb3_worldvln.envs.spaces import ACTION_DIM
 from sb3_worldvln.envs.tasks import Episode, get_scene, make_episode
 from sb3_worldvln.envs.text import tokenize
 
-STATE_DIM = 6
-ACTION_DIM = 4
 # Train episode ids drawn when a reset names none.
 _TRAIN_ID_RANGE = 2**31 - 1
-
-
-def observation_space(config: EnvConfig) -> spaces.Dict:
-    """The Dict observation space every env of this project shares (see the env docstring)."""
-    return spaces.Dict({
-        "frames": spaces.Box(0, 255, (config.num_frames, config.height, config.width, 3), np.uint8),
-        "instruction": spaces.Box(0, config.vocab_size - 1, (config.instruction_len,), np.int64),
-        # Positions relative to the start stay far inside +-1e4 m; finite bounds keep checkers quiet.
-        "state": spaces.Box(-1e4, 1e4, (STATE_DIM,), np.float32),
-    })
-
-
-def action_space(config: EnvConfig) -> spaces.Box:
-    return spaces.Box(-1.0, 1.0, (config.segment_len, ACTION_DIM), np.float32)
 
 
 @dataclass

@@ -11,7 +11,8 @@ from gymnasium.utils import seeding
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices, VecEnvStepReturn
 
 from sb3_worldvln.envs.config import EnvConfig
-from sb3_worldvln.envs.core import SimulatorCore, action_space, observation_space
+from sb3_worldvln.envs.core import SimulatorCore
+from sb3_worldvln.envs.spaces import action_space, observation_space
 from sb3_worldvln.envs.topdown import render_overview
 
 

@@ -56,6 +56,7 @@ from sb3_worldvln.envs.mavlink.geometry import (
 from sb3_worldvln.envs.mavlink.link import LinkConfig, MAVLinkLink
 from sb3_worldvln.envs.mavlink.safety import SafetyConfig, clamp_segment
 from sb3_worldvln.envs.mavlink.supervisor import SafetySupervisor
+from sb3_worldvln.envs.spaces import action_space, observation_space
 from sb3_worldvln.envs.text import tokenize
 
 GoAhead = Callable[[int, str], bool]
@@ -170,13 +171,7 @@ class MAVLinkVecEnv(VecEnv):
         if len(cameras) != len(c.connect):
             raise ValueError(f"{len(cameras)} cameras for {len(c.connect)} vehicles; give one each")
         self.go_ahead = go_ahead
-        observation_space = gym.spaces.Dict({
-            "frames": gym.spaces.Box(0, 255, (1 + c.context_frames, c.height, c.width, 3), np.uint8),
-            "instruction": gym.spaces.Box(0, c.vocab_size - 1, (c.instruction_len,), np.int64),
-            "state": gym.spaces.Box(-np.inf, np.inf, (6,), np.float32),
-        })
-        action_space = gym.spaces.Box(-1.0, 1.0, (c.segment_len, 4), np.float32)
-        super().__init__(len(c.connect), observation_space, action_space)
+        super().__init__(len(c.connect), observation_space(c), action_space(c))
         self.vehicles: list[_Vehicle] = []
         self._actions: np.ndarray | None = None
         try:

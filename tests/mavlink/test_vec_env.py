@@ -206,3 +206,15 @@ def test_opencv_camera_file_and_errors(tmp_path):
     with pytest.raises(CameraError, match="cannot open"):
         OpenCVCamera(99, 32, 32).start()
     assert time.monotonic() - t0 < 5.0
+
+
+def test_spaces_equal_the_simulators_so_sim_trained_policies_load(make_sim, tmp_path):
+    from sb3_worldvln.envs.aerial_vln import AerialVLNEnv
+
+    env = _env(make_sim(), tmp_path)
+    try:
+        sim_env = AerialVLNEnv(height=32, width=32, segment_len=4, context_frames=3)
+        assert env.observation_space == sim_env.observation_space
+        assert env.action_space == sim_env.action_space
+    finally:
+        env.close()
