@@ -19,13 +19,13 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import zipfile
 from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
 
 from sb3_worldvln import evaluation as ev
+from sb3_worldvln.checkpoints import load_model
 from sb3_worldvln.io import atomic_write_text
 
 SUITES = ("uavflow", "indoor")
@@ -101,32 +101,6 @@ def _check_args(args: argparse.Namespace) -> None:
 
 
 # ------------------------------------------------------------------------------------------ models
-
-
-def load_model(path: str, device: str = "cpu"):
-    """Load an SB3 zip saved by GRPO or PPO (a stage-1 SFT checkpoint is a PPO zip).
-
-    GRPO zips hold a ``ref_policy`` and are tried with ``GRPO.load`` first; everything else with
-    ``PPO.load`` first. :raises ValueError: naming why each algorithm could not read it.
-    """
-    from stable_baselines3 import PPO
-
-    from sb3_worldvln.grpo import GRPO
-
-    if not os.path.isfile(path):
-        raise FileNotFoundError(f"--model {path!r}: no such file (or a baseline: {', '.join(ev.BASELINES)})")
-    if not zipfile.is_zipfile(path):
-        raise ValueError(f"--model {path!r} is not an SB3 zip (saved by model.save)")
-    with zipfile.ZipFile(path) as archive:
-        names = set(archive.namelist())
-    candidates = (GRPO, PPO) if "ref_policy.pth" in names else (PPO, GRPO)
-    errors = []
-    for algo in candidates:
-        try:
-            return algo.load(path, device=device)
-        except Exception as err:  # noqa: BLE001 - any failure means "not this algorithm"; all are reported
-            errors.append(f"{algo.__name__}.load: {type(err).__name__}: {err}")
-    raise ValueError(f"--model {path!r} could not be loaded as GRPO or PPO:\n  " + "\n  ".join(errors))
 
 
 def model_env_config(model) -> dict[str, int]:

@@ -17,7 +17,7 @@ import numpy as np
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--model", default="hover",
-                        help="'hover', 'random', or the path of an SB3 .zip (loaded with PPO.load)")
+                        help="'hover', 'random', or the path of an SB3 .zip saved by GRPO, PPO or sft")
     parser.add_argument("--connect", default="udpin://127.0.0.1:14540", help="MAVLink URI of the vehicle")
     parser.add_argument("--camera", default="0", help="OpenCV source: device index, file or RTSP/HTTP URL")
     parser.add_argument("--instruction", required=True, help="what the vehicle should do")
@@ -41,9 +41,9 @@ def _policy(spec: str, action_shape: tuple[int, ...], seed: int):
         return lambda obs: np.zeros((1, *action_shape), np.float32)
     if spec == "random":
         return lambda obs: rng.uniform(-1, 1, (1, *action_shape)).astype(np.float32)
-    from stable_baselines3 import PPO
+    from sb3_worldvln.checkpoints import load_model
 
-    model = PPO.load(spec, device="cpu")
+    model = load_model(spec, device="cpu")
     return lambda obs: model.predict(obs, deterministic=True)[0]
 
 

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import torch
 
+from sb3_worldvln.checkpoints import load_model
 from sb3_worldvln.cli import main
-from sb3_worldvln.eval_cli import load_model
 
 # The tiny preset's smallest env: 32x32 frames, 1 + 4 context frames, K = 4.
 ENV = dict(height=32, width=32, context_frames=4, segment_len=4, max_segments=2)
