@@ -218,3 +218,38 @@ def test_spaces_equal_the_simulators_so_sim_trained_policies_load(make_sim, tmp_
         assert env.action_space == sim_env.action_space
     finally:
         env.close()
+
+
+def test_trained_policy_flies_a_closed_loop_episode(make_sim, tmp_path):
+    """A (tiny) policy trained in the simulator -> MAVLinkVecEnv -> UDP -> simulated vehicle -> simulated
+    camera (the real ray caster) -> the policy again, until the episode ends; nothing leaves the fence."""
+    from stable_baselines3 import PPO
+
+    from sb3_worldvln.checkpoints import load_model
+    from sb3_worldvln.envs.vec_env import AerialVLNVecEnv
+    from sb3_worldvln.policy import WorldVLNPolicy
+
+    sim_env = AerialVLNVecEnv(2, height=32, width=32, segment_len=4, context_frames=4, max_segments=3)
+    PPO(WorldVLNPolicy, sim_env, n_steps=4, batch_size=8, n_epochs=1,
+        policy_kwargs={"preset": "tiny"}).learn(8).save(tmp_path / "policy.zip")
+    model = load_model(str(tmp_path / "policy.zip"))
+
+    sim = make_sim()
+    safety = SafetyConfig(allow_arming=True, max_speed_m_s=3.0, max_accel_m_s2=6.0, max_yaw_rate_deg_s=180.0)
+    cfg = MAVLinkEnvConfig(connect=[f"udpout://127.0.0.1:{sim.port}"], height=32, width=32, segment_len=4,
+                           context_frames=4, max_segments=3, log_dir=str(tmp_path / "logs"), safety=safety,
+                           instruction="fly forward 2 meters")
+    env = MAVLinkVecEnv(cfg, [lambda pose_fn: SimulatedCamera(pose_fn, 32, 32)], go_ahead=lambda i, m: True)
+    try:
+        assert env.observation_space == sim_env.observation_space
+        obs = env.reset()
+        for _ in range(3):
+            actions, _ = model.predict(obs, deterministic=True)
+            obs, _, dones, infos = env.step(actions)
+            if dones[0]:
+                break
+        assert dones[0] and infos[0]["end_reason"] in ("stop", "max_segments")
+        assert infos[0]["terminal_observation"]["frames"].std() > 5  # real rendered frames came back
+        assert sim.stats.fence_breaches == 0
+    finally:
+        env.close()
