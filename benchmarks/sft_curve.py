@@ -9,7 +9,7 @@ evaluates on the validation split. Results are appended to the JSON file after e
 A run is ``preset:minutes[:variant]``; variants: ``default`` (decoder on the world model's predicted
 latents, L_act also training the world model), ``gt`` (decoder on ground-truth latents only, the
 paper's recipe), ``both``, ``nograd`` (predicted latents, no L_act gradient into the world model),
-``teacher`` (default plus the teacher and alignment phases).
+``teacher`` (default plus the teacher and alignment phases), ``lr2e-3`` (default at 4x the learning rate).
 """
 
 from __future__ import annotations
@@ -26,6 +26,7 @@ VARIANTS = {
     "both": {"decoder_latents": "both"},
     "nograd": {"predicted_grad": False},
     "teacher": {"teacher": True},
+    "lr2e-3": {"lr": 2e-3},
 }
 CLASSES = ("approach", "retreat", "pass", "land", "turn", "move", "shift", "rotate", "surround", "ascend_descend")
 
@@ -56,6 +57,7 @@ def single(args) -> None:
               "threads": args.threads, "val_episodes": args.eval_episodes, "sr": final.get("sr"),
               "ne": final.get("ne"), "classes": final.get("classes", {}), "phases": report["phases"],
               "main_samples_per_s": report["main_samples_per_s"], "peak_rss_mb": report["peak_rss_mb"],
+              "final_losses": report["final_losses"],
               "demonstrations": report["demonstrations"], "model": os.path.join(run_dir, "model.zip")}
     print(json.dumps(record))
 

@@ -212,3 +212,27 @@ def test_sft_command_collects_trains_and_reports_val_sr(tmp_path, capsys):
     assert "demonstrations: 4 episodes" in out and "final val SR" in out
     assert PPO.load(tmp_path / MODEL_ZIP, device="cpu").policy.config.height == 32
     assert main([*argv, "--resume"]) == 0  # a finished run resumes to the same end
+
+
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        (dict(minutes=0), "minutes=0 must be > 0"),
+        (dict(decoder_latents="both_ways"), "decoder_latents='both_ways' is not valid"),
+        (dict(tokenizer_share=0.6, teacher=True, teacher_share=0.3, align_share=0.2), "phase shares sum to 1.10"),
+        (dict(max_steps={"warmup": 3}), "unknown phases \\['warmup'\\]"),
+        (dict(tokenizer_lr=0.0), "tokenizer_lr=0.0 must be > 0"),
+    ],
+)
+def test_config_errors_name_the_bad_value(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        SFTConfig(**kwargs)
+
+
+def test_phase_budgets_split_the_minutes():
+    cfg = SFTConfig(minutes=10, tokenizer_share=0.2, teacher=True, teacher_share=0.1, align_share=0.05)
+    assert cfg.phase_seconds("tokenizer") == pytest.approx(120)
+    assert cfg.phase_seconds("teacher") == pytest.approx(60)
+    assert cfg.phase_seconds("align") == pytest.approx(30)
+    assert cfg.phase_seconds("main") == pytest.approx(390)
+    assert SFTConfig(minutes=10, tokenizer_share=0.2).phase_seconds("teacher") == 0

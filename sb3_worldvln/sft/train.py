@@ -57,6 +57,9 @@ class SFTConfig:
     :param max_steps: optional step limit per phase name (tests; a phase stops at whichever comes first).
     :param batch_size: samples per step of the teacher, alignment and main phases.
     :param tokenizer_batch_size: clips of K + 1 frames per tokenizer step.
+    :param tokenizer_lr: AdamW learning rate of the tokenizer phase. Every later phase sees the world only
+        through its tokens, so short budgets live or die by it: at 5e-4 a 45 s phase left the
+        reconstruction no better than the mean colour (MSE 0.045); 3e-3 with 16 clips reached 0.015 in 75 s.
     :param lr, weight_decay, grad_clip: AdamW and gradient norm clipping.
     :param wm_weight, act_weight: weights of L_wm and L_act in the main phase.
     :param decoder_latents: ``"gt"``, ``"predicted"`` or ``"both"`` (see module docstring).
@@ -72,13 +75,14 @@ class SFTConfig:
     preset: str = "small"
     model_overrides: dict = field(default_factory=dict)
     minutes: float = 10.0
-    tokenizer_share: float = 0.15
+    tokenizer_share: float = 0.25
     teacher_share: float = 0.08
     align_share: float = 0.04
     teacher: bool = False
     max_steps: dict = field(default_factory=dict)
     batch_size: int = 32
-    tokenizer_batch_size: int = 8
+    tokenizer_batch_size: int = 16
+    tokenizer_lr: float = 3e-3
     lr: float = 5e-4
     weight_decay: float = 0.01
     grad_clip: float = 1.0
@@ -110,7 +114,7 @@ class SFTConfig:
         for name in ("batch_size", "tokenizer_batch_size", "log_every"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name}={getattr(self, name)} must be >= 1")
-        for name in ("lr", "grad_clip", "checkpoint_minutes"):
+        for name in ("lr", "tokenizer_lr", "grad_clip", "checkpoint_minutes"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name}={getattr(self, name)} must be > 0")
         for name in ("weight_decay", "wm_weight", "act_weight", "eval_every_minutes"):
@@ -184,8 +188,8 @@ class Trainer:
                 "main": lambda: [p for m in (self.text_encoder, self.world_model, self.decoder)
                                  for p in m.parameters()],
             }[phase]()
-            self.optimizers[phase] = torch.optim.AdamW(params, lr=self.config.lr,
-                                                       weight_decay=self.config.weight_decay)
+            lr = self.config.tokenizer_lr if phase == "tokenizer" else self.config.lr
+            self.optimizers[phase] = torch.optim.AdamW(params, lr=lr, weight_decay=self.config.weight_decay)
         return self.optimizers[phase]
 
     def save_checkpoint(self) -> None:
@@ -259,6 +263,9 @@ class Trainer:
             t0 = time.perf_counter()
             scalars = step_fn()
             dt = time.perf_counter() - t0
+            ema = self.state.setdefault("loss_ema", {}).setdefault(phase, {})
+            for key, value in scalars.items():  # smoothed losses for the report (about the last 50 steps)
+                ema[key] = value if key not in ema else 0.98 * ema[key] + 0.02 * value
             self.state["elapsed"] += dt
             self.state["train_seconds"] += dt
             self.state["step"] += 1
@@ -441,6 +448,7 @@ class Trainer:
             "main_samples_per_s": (main.get("steps", 0) * self.config.batch_size / main["seconds"]
                                    if main.get("seconds") else None),
             "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+            "final_losses": self.state.get("loss_ema", {}),
             "history": self.state["history"],
         }
         atomic_write_text(os.path.join(self.out_dir, "history.json"), json.dumps(report, indent=1))
