@@ -7,6 +7,7 @@ from gymnasium.utils.env_checker import check_env as gym_check_env
 from stable_baselines3.common.env_checker import check_env as sb3_check_env
 
 import sb3_worldvln  # noqa: F401  (registers the ids)
+from sb3_worldvln.envs import tasks
 from sb3_worldvln.envs.aerial_vln import AerialVLNEnv
 
 SMALL = {"height": 32, "width": 32}
@@ -165,3 +166,18 @@ def test_custom_resolution_and_segment_length():
     assert obs["frames"].shape == (3, 24, 40, 3) and info["expert_action"].shape == (4, 4)
     obs, *_ = env.step(info["expert_action"])
     assert obs["state"][-1] == pytest.approx(1 / 20)
+
+
+def test_user_instruction_file_through_reset_options(tmp_path):
+    good = tmp_path / "mine.yaml"
+    good.write_text("rotate: ['Spin {angle} to your {direction}, please.']\n")
+    env = AerialVLNEnv(**SMALL)
+    rotate_id = next(i for i in range(139) if tasks.episode_category("uavflow", "val", i) == "rotate")
+    _, info = env.reset(options={"episode_id": rotate_id, "split": "val", "instructions": str(good)})
+    assert info["instruction_text"].startswith("Spin ") and "degrees to your" in info["instruction_text"]
+    _, fixed = env.reset(options={"episode_id": rotate_id, "split": "val"})
+    assert fixed["instruction_text"].startswith("Rotate in place")
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("rotate: ['Spin {angle} to the {side}.']\n")
+    with pytest.raises(ValueError, match="side"):
+        env.reset(options={"episode_id": rotate_id, "split": "val", "instructions": str(bad)})
