@@ -6,10 +6,11 @@ evaluates on the validation split. Results are appended to the JSON file after e
     python benchmarks/sft_curve.py --demos DEMO_DIR --out RUN_DIR --json sft_curve.json \
         --runs tiny:5 tiny:5:gt tiny:5:teacher small:10
 
-A run is ``preset:minutes[:variant]``; variants: ``default`` (decoder on the world model's predicted
-latents, L_act also training the world model), ``gt`` (decoder on ground-truth latents only, the
-paper's recipe), ``both``, ``nograd`` (predicted latents, no L_act gradient into the world model),
-``teacher`` (default plus the teacher and alignment phases), ``lr2e-3`` (default at 4x the learning rate).
+A run is ``preset:minutes[:variant]``; variants: ``default`` (:class:`SFTConfig` defaults: teacher and
+alignment phases, decoder on the world model's predicted latents with L_act also training the world
+model), ``noteacher`` (the same without the teacher), ``gt`` (no teacher, decoder on ground-truth
+latents only: the paper's L_act), ``both``, ``nograd`` (no teacher, predicted latents without L_act
+gradient into the world model), ``teacher`` (= default), ``lr2e-3`` (default at 4x the learning rate).
 """
 
 from __future__ import annotations
@@ -22,9 +23,10 @@ import sys
 
 VARIANTS = {
     "default": {},
-    "gt": {"decoder_latents": "gt"},
-    "both": {"decoder_latents": "both"},
-    "nograd": {"predicted_grad": False},
+    "noteacher": {"teacher": False},
+    "gt": {"decoder_latents": "gt", "teacher": False},
+    "both": {"decoder_latents": "both", "teacher": False},
+    "nograd": {"predicted_grad": False, "teacher": False},
     "teacher": {"teacher": True},
     "lr2e-3": {"lr": 2e-3},
 }

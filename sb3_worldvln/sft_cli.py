@@ -31,7 +31,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="what the action decoder trains on: ground-truth or the world model's predicted latents")
     parser.add_argument("--no-predicted-grad", action="store_true",
                         help="L_act on predicted latents does not train the world model")
-    parser.add_argument("--teacher", action="store_true", help="teacher + alignment phases (paper appendix)")
+    parser.add_argument("--no-teacher", action="store_true",
+                        help="skip the teacher + alignment phases (paper appendix; on by default)")
     parser.add_argument("--eval-every", type=float, default=0.0, help="validation SR every N minutes (0: never)")
     parser.add_argument("--eval-episodes", type=int, default=40, help="episodes per periodic validation")
     parser.add_argument("--final-eval", type=int, default=100, help="validation episodes at the end (0: none)")
@@ -50,7 +51,7 @@ def run(args: argparse.Namespace) -> int:
     print(f"[sft] demonstrations: {manifest['episodes']} episodes, {manifest['samples']} segments in {demos}")
     config = SFTConfig(
         preset=args.preset, minutes=args.minutes, batch_size=args.batch_size, lr=args.lr,
-        decoder_latents=args.decoder_latents, predicted_grad=not args.no_predicted_grad, teacher=args.teacher,
+        decoder_latents=args.decoder_latents, predicted_grad=not args.no_predicted_grad, teacher=not args.no_teacher,
         eval_every_minutes=args.eval_every, eval_episodes=args.eval_episodes, final_eval_episodes=args.final_eval,
         checkpoint_minutes=args.checkpoint_minutes, seed=args.seed,
     )

@@ -33,6 +33,7 @@ def demos(tmp_path_factory):
 
 def _config(**kw):
     steps = kw.pop("max_steps", dict(tokenizer=2, teacher=2, align=2, main=3))
+    kw.setdefault("teacher", False)
     return SFTConfig(preset="tiny", minutes=30, batch_size=8, max_steps=steps, **kw)
 
 
@@ -235,4 +236,4 @@ def test_phase_budgets_split_the_minutes():
     assert cfg.phase_seconds("teacher") == pytest.approx(60)
     assert cfg.phase_seconds("align") == pytest.approx(30)
     assert cfg.phase_seconds("main") == pytest.approx(390)
-    assert SFTConfig(minutes=10, tokenizer_share=0.2).phase_seconds("teacher") == 0
+    assert SFTConfig(minutes=10, tokenizer_share=0.2, teacher=False).phase_seconds("teacher") == 0

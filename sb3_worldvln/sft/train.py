@@ -53,7 +53,8 @@ class SFTConfig:
     :param minutes: total wall-clock budget of all phases, minutes (evaluation time excluded).
     :param tokenizer_share, teacher_share, align_share: shares of ``minutes`` for those phases; the
         main phase gets the rest, less the time the cache phase took (it always runs to completion).
-    :param teacher: run the teacher and alignment phases.
+    :param teacher: run the teacher and alignment phases (default: at equal wall time the aligned,
+        teacher-initialised decoder was the only variant whose action loss left the marginal plateau).
     :param max_steps: optional step limit per phase name (tests; a phase stops at whichever comes first).
     :param batch_size: samples per step of the teacher, alignment and main phases.
     :param tokenizer_batch_size: clips of K + 1 frames per tokenizer step.
@@ -78,7 +79,7 @@ class SFTConfig:
     tokenizer_share: float = 0.25
     teacher_share: float = 0.08
     align_share: float = 0.04
-    teacher: bool = False
+    teacher: bool = True
     max_steps: dict = field(default_factory=dict)
     batch_size: int = 32
     tokenizer_batch_size: int = 16
