@@ -6,8 +6,8 @@ Phases, each with a wall-clock budget (a share of ``minutes``) and optionally a 
    codebook losses), then frozen.
 2. ``cache``: every demonstration video encoded once (:class:`~sb3_worldvln.sft.data.TokenCache`), so
    the later phases never run the image encoder.
-3. ``teacher`` (optional, the paper's appendix): a :class:`VideoActionTeacher` on raw frames -> expert
-   actions; then ``align``: the action decoder's embedding regressed onto the teacher's tokens, and
+3. ``teacher`` (on by default, the paper's appendix): a :class:`VideoActionTeacher` on raw frames ->
+   expert actions; then ``align``: the action decoder's embedding regressed onto the teacher's tokens, and
    the teacher's blocks and head copied into the decoder.
 4. ``main``: L_wm (teacher-forced next-clip token cross-entropy) + L_act (action decoder,
    HL-Gauss cross-entropy over bins) on the cached tokens. ``decoder_latents`` chooses what the
