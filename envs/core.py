@@ -13,9 +13,9 @@ import numpy as np
 
 from sb3_worldvln.envs import metrics
 from sb3_worldvln.envs.config import SPLITS, EnvConfig
-from sb3_worldvln.envs.geometry import apply_waypoints, to_local, wrap_angle
+from sb3_worldvln.envs.geometry import apply_waypoints_batch, to_local, wrap_angle
 from sb3_worldvln.envs.instructions import InstructionGrammar
-from sb3_worldvln.envs.oracle import Oracle
+from sb3_worldvln.envs.oracle import BatchOracle, Oracle
 from sb3_worldvln.envs.render import Renderer
 from sb3_worldvln.envs.scene import SceneBatch
 from sb3_worldvln.envs.spaces import ACTION_DIM
@@ -31,7 +31,6 @@ class _Slot:
     """Per-episode state of one slot."""
 
     episode: Episode
-    oracle: Oracle
     pose: np.ndarray  # (4,) world frame, yaw unwrapped
     trajectory: list  # poses after every waypoint, world frame
     instruction: np.ndarray  # (L,) int64
@@ -64,6 +63,9 @@ class SimulatorCore:
         self.renderer = Renderer(config.height, config.width, config.fov_deg, config.camera_pitch_deg)
         self.step_scale = np.array([config.step_m] * 3 + [np.deg2rad(config.step_yaw_deg)])
         self.slots: list[_Slot | None] = [None] * num_slots
+        self.oracle = BatchOracle(num_slots, config.segment_len, config.step_m, np.deg2rad(config.step_yaw_deg))
+        # Flyable volume per slot: (x_min, x_max, y_min, y_max, z_min, z_max).
+        self._volume = np.tile([-np.inf, np.inf, -np.inf, np.inf, 0.1, 100.0], (num_slots, 1))
         self.frames = np.zeros((num_slots, config.num_frames, config.height, config.width, 3), np.uint8)
         self._scene_batch: SceneBatch | None = None
         self._slot_scene = np.zeros(num_slots, np.int64)
@@ -96,12 +98,15 @@ class SimulatorCore:
             episode = make_episode(self.config.suite, split, int(episode_id))
             grammar = self._grammar(opts.get("instructions", self.default_instructions))
             text = self._instruction_text(grammar, episode)
-            oracle = Oracle(episode.reference, self.config.segment_len, self.config.step_m,
+            expert = Oracle(episode.reference, self.config.segment_len, self.config.step_m,
                             np.deg2rad(self.config.step_yaw_deg))
+            self.oracle.set_reference(i, episode.reference)
+            scene = get_scene(self.config.suite, episode.scene_seed)
+            top = scene.ceiling - 0.1 if scene.ceiling is not None else 100.0
+            self._volume[i] = (*scene.bounds, 0.1, top)
             self.slots[i] = _Slot(
                 episode=episode,
-                oracle=oracle,
-                expert_path=oracle.rollout(episode.start, self.config.max_segments),
+                expert_path=expert.rollout(episode.start, self.config.max_segments),
                 pose=episode.start.copy(),
                 trajectory=[episode.start.copy()],
                 instruction=tokenize(text, self.config.instruction_len, self.config.vocab_size),
@@ -112,7 +117,8 @@ class SimulatorCore:
         self._scene_batch = None
         first = self._render(indices, np.stack([self.slots[i].pose for i in indices])[:, None])
         self.frames[indices] = first[:, :1]  # first frame plus padding copies of it
-        return [self._info(i, done=False) for i in indices]
+        experts = self.oracle.segment(np.stack([self.slots[i].pose for i in indices]), indices)
+        return [self._info(i, False, expert) for i, expert in zip(indices, experts)]
 
     def _grammar(self, source: str) -> InstructionGrammar:
         if source not in self._grammars:
@@ -155,10 +161,13 @@ class SimulatorCore:
             history in :attr:`frames` is updated; finished slots are left for the caller to reset.
         """
         cfg = self.config
-        deltas = actions * self.step_scale
-        poses = np.empty((self.num_slots, cfg.segment_len, 4))
-        for i, slot in enumerate(self.slots):
-            poses[i] = self._clamp(slot, apply_waypoints(slot.pose, deltas[i]))
+        starts = np.stack([slot.pose for slot in self.slots])
+        poses = apply_waypoints_batch(starts, actions * self.step_scale)
+        # Keep the vehicle inside the flyable volume (above the ground, below a ceiling, in bounds).
+        for axis in range(3):
+            low, high = self._volume[:, 2 * axis, None], self._volume[:, 2 * axis + 1, None]
+            poses[..., axis] = np.clip(poses[..., axis], low, high)
+        experts = self.oracle.segment(poses[:, -1])
         new_frames = self._render(range(self.num_slots), poses)
         self._push_frames(new_frames)
 
@@ -181,22 +190,12 @@ class SimulatorCore:
                       + cfg.yaw_progress_weight * (prev_yaw - slot.yaw_error) - cfg.time_cost)
             terminated[i] = stopped
             truncated[i] = not stopped and slot.segment >= cfg.max_segments
-            info = self._info(i, done=bool(terminated[i] or truncated[i]))
+            info = self._info(i, bool(terminated[i] or truncated[i]), experts[i])
             if terminated[i] or truncated[i]:
                 reward += cfg.success_bonus * float(info["success"])
             rewards[i] = reward
             infos.append(info)
         return rewards, terminated, truncated, infos
-
-    def _clamp(self, slot: _Slot, poses: np.ndarray) -> np.ndarray:
-        """Keep the vehicle inside the flyable volume (above the ground, below a ceiling, in bounds)."""
-        scene = get_scene(self.config.suite, slot.episode.scene_seed)
-        b = scene.bounds
-        poses[:, 0] = np.clip(poses[:, 0], b[0], b[1])
-        poses[:, 1] = np.clip(poses[:, 1], b[2], b[3])
-        top = scene.ceiling - 0.1 if scene.ceiling is not None else 100.0
-        poses[:, 2] = np.clip(poses[:, 2], 0.1, top)
-        return poses
 
     def _push_frames(self, new_frames: np.ndarray) -> None:
         """Slide (N, K, H, W, 3) new frames into the history after the fixed first frame."""
@@ -239,7 +238,7 @@ class SimulatorCore:
             "state": np.asarray(states, np.float32),
         }
 
-    def _info(self, i: int, done: bool) -> dict:
+    def _info(self, i: int, done: bool, expert_action: np.ndarray) -> dict:
         slot = self.slots[i]
         episode = slot.episode
         info = {
@@ -247,7 +246,7 @@ class SimulatorCore:
             "split": episode.split,
             "category": episode.category,
             "instruction_text": slot.text,
-            "expert_action": slot.oracle.segment(slot.pose),
+            "expert_action": expert_action,
             "distance_to_goal": slot.position_error,
             "yaw_error": slot.yaw_error,
         }

@@ -74,6 +74,21 @@ def apply_waypoints(pose, deltas) -> np.ndarray:
     return out
 
 
+def apply_waypoints_batch(poses: np.ndarray, deltas: np.ndarray) -> np.ndarray:
+    """:func:`apply_waypoints` for N poses at once: (N, 4) and (N, K, 4) metric waypoints -> (N, K, 4)."""
+    out = np.empty(deltas.shape, dtype=np.float64)
+    current = np.asarray(poses, dtype=np.float64).copy()
+    for k in range(deltas.shape[1]):
+        c, s = np.cos(current[:, 3]), np.sin(current[:, 3])
+        d = deltas[:, k]
+        current[:, 0] += c * d[:, 0] - s * d[:, 1]
+        current[:, 1] += s * d[:, 0] + c * d[:, 1]
+        current[:, 2] += d[:, 2]
+        current[:, 3] += d[:, 3]
+        out[:, k] = current
+    return out
+
+
 def body_delta(pose, targets) -> np.ndarray:
     """Body-frame waypoint deltas (dx, dy, dz, dyaw) from ``pose`` (4,) to ``targets`` (M, 4).
 

@@ -1,4 +1,4 @@
-"""The analytic expert: follows an episode's dense reference path from wherever the agent is.
+"""The analytic expert: follows each episode's dense reference path from wherever the agent is.
 
 Every task class builds its own reference (straight line, arc for Surround, detour for Pass, glide for
 Land ...); the oracle only has to track it. From the current pose it takes, waypoint by waypoint, the
@@ -6,17 +6,17 @@ furthest reference pose still reachable in one waypoint (every body-frame axis w
 yaw within ``step_yaw``) and moves there exactly. Off the path (DAgger-style queries from an agent's
 pose) it heads for a point just ahead of the nearest reference pose with clipped steps, which brings it
 back. Once at the final pose it outputs zeros, and a segment of zeros is the stop.
+
+:class:`BatchOracle` does this for N episodes at once with array operations (the batched simulator's
+hot path); :class:`Oracle` is the same thing for one episode.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from sb3_worldvln.envs.geometry import apply_waypoints, body_delta
-
 # Tolerances of the reachability test, so that float round-off never turns an exact move infeasible.
-_EPS_M = 1e-6
-_EPS_RAD = 1e-7
+_EPS = np.array([1e-6, 1e-6, 1e-6, 1e-7])
 # Metres per radian when comparing poses that differ in yaw (rotations in place have equal positions).
 _YAW_WEIGHT_M_PER_RAD = 1.0
 # When off the path, aim this many reference points (about 0.5 m) past the nearest one.
@@ -25,54 +25,91 @@ _OFF_PATH_LOOKAHEAD = 10
 # (5 cm / 1 degree apart) ahead; searching a window instead of the whole path keeps the oracle cheap.
 _REACH_WINDOW = 64
 # Closer than this to the final pose counts as arrived.
-_ARRIVED_M = 1e-4
-_ARRIVED_RAD = 1e-4
+_ARRIVED = np.array([1e-4, 1e-4, 1e-4, 1e-4])
 
 
-class Oracle:
-    """Expert for one episode.
+class BatchOracle:
+    """Experts for N episodes.
 
-    :param reference: (M, 4) dense reference poses (world frame), ending at the goal.
+    :param num_slots: N.
     :param segment_len: K, waypoints per segment.
     :param step_m: metres per unit of normalised translation action.
     :param step_yaw: radians per unit of normalised yaw action.
     """
 
-    def __init__(self, reference: np.ndarray, segment_len: int, step_m: float, step_yaw: float) -> None:
-        self.reference = np.asarray(reference, dtype=np.float64)
+    def __init__(self, num_slots: int, segment_len: int, step_m: float, step_yaw: float) -> None:
         self.segment_len = segment_len
         self.limits = np.array([step_m, step_m, step_m, step_yaw])
-        self.progress = 0  # index into the reference reached so far (never decreases)
+        self._references: list[np.ndarray | None] = [None] * num_slots
+        self.progress = np.zeros(num_slots, np.int64)  # reference index reached (never decreases)
+        self._padded: np.ndarray | None = None  # (N, M_max, 4), each row padded with its goal
+        self._lengths = np.ones(num_slots, np.int64)
 
-    def observe(self, pose: np.ndarray) -> None:
-        """Advance the progress index to the reference pose nearest to the agent's actual ``pose``."""
-        self.progress = max(self.progress, self._nearest(pose, self.progress))
+    def set_reference(self, slot: int, reference: np.ndarray) -> None:
+        """Start slot ``slot`` on a new (M, 4) world-frame reference ending at its goal."""
+        self._references[slot] = np.asarray(reference, dtype=np.float64)
+        self.progress[slot] = 0
+        self._padded = None
+
+    def segment(self, poses: np.ndarray, slots=None) -> np.ndarray:
+        """Expert segments from ``poses`` (n, 4) of ``slots`` (default: all): (n, K, 4) float32 actions
+        in normalised units, in [-1, 1]. Advances each slot's progress to its nearest reference pose."""
+        slots = np.arange(len(self._references)) if slots is None else np.asarray(slots, np.int64)
+        refs, lengths = self._arrays()
+        refs, lengths = refs[slots], lengths[slots]
+        current = np.asarray(poses, dtype=np.float64).copy()
+        self.progress[slots] = np.maximum(self.progress[slots], _nearest(refs, lengths, current, self.progress[slots]))
+        progress = self.progress[slots].copy()
+        rows = np.arange(len(slots))
+        goal = refs[rows, lengths - 1]
+        window = np.arange(_REACH_WINDOW)
+        deltas = np.zeros((len(slots), self.segment_len, 4))
+        for k in range(self.segment_len):
+            arrived = np.all(np.abs(_body_delta(current, goal)) < _ARRIVED, axis=1)
+            idx = np.minimum(progress[:, None] + window, lengths[:, None] - 1)  # (n, W)
+            ahead = _body_delta(current[:, None], refs[rows[:, None], idx])  # (n, W, 4)
+            reachable = np.all(np.abs(ahead) <= self.limits + _EPS, axis=2)
+            can_reach = reachable.any(axis=1)
+            furthest = _REACH_WINDOW - 1 - np.argmax(reachable[:, ::-1], axis=1)
+            step = np.where(can_reach[:, None], ahead[rows, furthest], 0.0)
+            if not can_reach.all():
+                nearest = _nearest(refs, lengths, current, progress)
+                target = refs[rows, np.minimum(nearest + _OFF_PATH_LOOKAHEAD, lengths - 1)]
+                clipped = np.clip(_body_delta(current, target), -self.limits, self.limits)
+                step = np.where(can_reach[:, None], step, clipped)
+                progress = np.where(can_reach, progress, nearest)
+            progress = np.where(can_reach & ~arrived, idx[rows, furthest], progress)
+            step[arrived] = 0.0
+            deltas[:, k] = step
+            current = _apply(current, step)
+        return np.clip(deltas / self.limits, -1.0, 1.0).astype(np.float32)
+
+    def _arrays(self) -> tuple[np.ndarray, np.ndarray]:
+        if self._padded is None:
+            refs = [r if r is not None else np.zeros((1, 4)) for r in self._references]
+            self._lengths = np.array([len(r) for r in refs], np.int64)
+            padded = np.empty((len(refs), int(self._lengths.max()), 4))
+            for i, r in enumerate(refs):
+                padded[i, : len(r)] = r
+                padded[i, len(r):] = r[-1]
+            self._padded = padded
+        return self._padded, self._lengths
+
+
+class Oracle:
+    """Expert for one episode (a :class:`BatchOracle` of one slot).
+
+    :param reference: (M, 4) dense reference poses (world frame), ending at the goal.
+    """
+
+    def __init__(self, reference: np.ndarray, segment_len: int, step_m: float, step_yaw: float) -> None:
+        self._batch = BatchOracle(1, segment_len, step_m, step_yaw)
+        self._batch.set_reference(0, reference)
+        self.limits = self._batch.limits
 
     def segment(self, pose: np.ndarray) -> np.ndarray:
-        """Expert segment from ``pose``: (K, 4) float32 actions in normalised units, in [-1, 1]."""
-        self.observe(pose)
-        progress = self.progress
-        deltas = np.zeros((self.segment_len, 4))
-        current = np.asarray(pose, dtype=np.float64).copy()
-        goal = self.reference[-1]
-        for k in range(self.segment_len):
-            to_goal = body_delta(current, goal[None])[0]
-            if np.all(np.abs(to_goal[:3]) < _ARRIVED_M) and abs(to_goal[3]) < _ARRIVED_RAD:
-                break
-            ahead = body_delta(current, self.reference[progress : progress + _REACH_WINDOW])
-            reachable = np.all(np.abs(ahead) <= self.limits + np.array([_EPS_M] * 3 + [_EPS_RAD]), axis=1)
-            if reachable.any():
-                step = int(np.flatnonzero(reachable)[-1])
-                deltas[k] = ahead[step]
-                progress += step
-            else:
-                nearest = self._nearest(current, progress)
-                target = min(nearest + _OFF_PATH_LOOKAHEAD, len(self.reference) - 1)
-                deltas[k] = np.clip(body_delta(current, self.reference[target][None])[0], -self.limits,
-                                    self.limits)
-                progress = nearest
-            current = apply_waypoints(current, deltas[k : k + 1])[0]
-        return np.clip(deltas / self.limits, -1.0, 1.0).astype(np.float32)
+        """Expert segment from ``pose`` (4,): (K, 4) float32 actions in normalised units."""
+        return self._batch.segment(np.asarray(pose, dtype=np.float64)[None])[0]
 
     def rollout(self, start: np.ndarray, max_segments: int) -> np.ndarray:
         """The expert's own trajectory from ``start``: (1 + K * n, 4) poses after every waypoint, up to
@@ -82,16 +119,43 @@ class Oracle:
         poses = [pose[None]]
         for _ in range(max_segments):
             actions = self.segment(pose)
-            executed = apply_waypoints(pose, actions * self.limits)
+            executed = np.empty((len(actions), 4))
+            for k, a in enumerate(actions.astype(np.float64) * self.limits):
+                pose = _apply(pose[None], a[None])[0]
+                executed[k] = pose
             poses.append(executed)
-            pose = executed[-1]
             if not actions.any():
                 break
-        self.progress = 0
         return np.concatenate(poses)
 
-    def _nearest(self, pose: np.ndarray, start: int) -> int:
-        rest = self.reference[start:]
-        d = body_delta(pose, rest)
-        cost = np.linalg.norm(d[:, :3], axis=1) + _YAW_WEIGHT_M_PER_RAD * np.abs(d[:, 3])
-        return start + int(np.argmin(cost))
+
+def _body_delta(poses: np.ndarray, targets: np.ndarray) -> np.ndarray:
+    """Body-frame (dx, dy, dz, wrapped dyaw) from ``poses`` (..., 4) to ``targets`` (..., 4)."""
+    d = targets - poses
+    c, s = np.cos(poses[..., 3]), np.sin(poses[..., 3])
+    out = np.empty(np.broadcast_shapes(poses.shape, targets.shape))
+    out[..., 0] = c * d[..., 0] + s * d[..., 1]
+    out[..., 1] = -s * d[..., 0] + c * d[..., 1]
+    out[..., 2] = d[..., 2]
+    out[..., 3] = (d[..., 3] + np.pi) % (2.0 * np.pi) - np.pi
+    return out
+
+
+def _apply(poses: np.ndarray, steps: np.ndarray) -> np.ndarray:
+    """One body-frame waypoint ``steps`` (n, 4) from ``poses`` (n, 4): translate, then turn."""
+    c, s = np.cos(poses[:, 3]), np.sin(poses[:, 3])
+    out = poses.copy()
+    out[:, 0] += c * steps[:, 0] - s * steps[:, 1]
+    out[:, 1] += s * steps[:, 0] + c * steps[:, 1]
+    out[:, 2] += steps[:, 2]
+    out[:, 3] += steps[:, 3]
+    return out
+
+
+def _nearest(refs: np.ndarray, lengths: np.ndarray, poses: np.ndarray, start: np.ndarray) -> np.ndarray:
+    """Per slot, the index in ``[start, length)`` of the reference pose nearest to ``poses`` (n, 4)."""
+    d = _body_delta(poses[:, None], refs)
+    cost = np.linalg.norm(d[..., :3], axis=2) + _YAW_WEIGHT_M_PER_RAD * np.abs(d[..., 3])
+    j = np.arange(refs.shape[1])
+    cost[(j[None] < start[:, None]) | (j[None] >= lengths[:, None])] = np.inf
+    return np.argmin(cost, axis=1)
