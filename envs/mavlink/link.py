@@ -36,6 +36,10 @@ class CommandError(RuntimeError):
     """A command was refused by the vehicle or never acknowledged."""
 
 
+# Mode/arming commands are re-sent this many times while HEARTBEAT does not show their effect.
+_CONFIRM_ATTEMPTS = 3
+
+
 @dataclass
 class LinkConfig:
     """Settings of a :class:`MAVLinkLink`.
@@ -65,7 +69,8 @@ class LinkConfig:
     accel_m_s2: float = 1.0
     max_yaw_rate_deg_s: float = 45.0
     command_timeout_s: float = 0.5
-    command_retries: int = 3
+    # At 20% loss each way an attempt fails 36% of the time: 6 re-sends lose a command ~0.1% of the time.
+    command_retries: int = 6
 
     def __post_init__(self) -> None:
         if not 1 <= self.source_system <= 255:
@@ -292,7 +297,7 @@ class MAVLinkLink:
         the vehicle falls back (or the heartbeats that would show it are lost), so re-sending within
         the time budget is what a ground station does too."""
         deadline = time.monotonic() + timeout_s
-        attempts = max(1, self.config.command_retries)
+        attempts = _CONFIRM_ATTEMPTS
         for attempt in range(attempts):
             self.command_ok(command, params, what=what)
             remaining = deadline - time.monotonic()
