@@ -35,8 +35,10 @@ def test_link_loss_holds_within_half_a_second(make_sim, make_link):
     link.wait_for(lambda s: sup.active, 1.0, "link loss detected")
     reaction = sup.last_response_time - t_drop
     assert 0.2 < reaction < 0.5, reaction
-    assert "link_lost" in sup.reasons and sup.level == Level.HOLD_POSITION
+    # Position messages and the rest stop together; whichever timed out first names the first response.
+    assert sup.reasons & {"link_lost", "stale_position"} and sup.level == Level.HOLD_POSITION
     assert link.last_hold_time - t_drop < 0.5
+    link.wait_for(lambda s: "link_lost" in sup.reasons, 0.5, "link loss named")
     goal = link.goal
     link.set_goal(np.array([9.0, 0.0, -2.0, 0.0]))  # locked: ignored
     np.testing.assert_array_equal(link.goal, goal)
