@@ -187,6 +187,18 @@ def _pick_landmark(scene: Scene, rng: np.random.Generator, kinds=None) -> int | 
     return int(rng.choice(candidates)) if candidates else None
 
 
+def _landmark_and_start(scene: Scene, rng: np.random.Generator, kinds, near: float, far: float, z_range,
+                        yaw_jitter_deg: float = 20.0):
+    """A landmark of ``kinds`` in the open area and a free start ``near`` to ``far`` metres beyond its
+    footprint radius, looking at it: ``(index, landmark, start)``, or ``None`` to retry."""
+    landmark = _pick_landmark(scene, rng, kinds)
+    if landmark is None:
+        return None
+    lm = scene.landmarks[landmark]
+    start = _start_facing(scene, rng, landmark, (lm.radius + near, lm.radius + far), z_range, yaw_jitter_deg)
+    return None if start is None else (landmark, lm, start)
+
+
 def _start_facing(scene: Scene, rng: np.random.Generator, landmark: int, dist_range, z_range,
                   yaw_jitter_deg: float = 20.0):
     """A free start pose at a horizontal distance (from the landmark centre) in ``dist_range``,
@@ -245,14 +257,11 @@ def _build_beside(scene, rng, class_id: str, kinds, standoff: float, start_range
                   landing: bool) -> _Built:
     """Approach and Land: go around the object to its front/back/left/right (as seen from the start),
     ``standoff`` metres off its footprint, facing it; Land also glides down to the ground."""
-    landmark = _pick_landmark(scene, rng, kinds)
-    if landmark is None:
+    found = _landmark_and_start(scene, rng, kinds, standoff + start_range[0], standoff + start_range[1], z_range)
+    if found is None:
         return None
-    lm = scene.landmarks[landmark]
+    landmark, lm, start = found
     radius = lm.radius + standoff
-    start = _start_facing(scene, rng, landmark, (radius + start_range[0], radius + start_range[1]), z_range)
-    if start is None:
-        return None
     side = str(rng.choice(["front", "back", "left", "right"]))
     view = (lm.position[:2] - start[:2]) / np.linalg.norm(lm.position[:2] - start[:2])
     target = lm.position[:2] + radius * _side_direction(view, side)
@@ -271,13 +280,10 @@ _build_land = functools.partial(_build_beside, class_id="land", kinds=_SMALL_KIN
 
 
 def _build_retreat(scene, rng) -> _Built:
-    landmark = _pick_landmark(scene, rng)
-    if landmark is None:
+    found = _landmark_and_start(scene, rng, None, 2.5, 6.0, (2.0, 5.0), 10.0)
+    if found is None:
         return None
-    lm = scene.landmarks[landmark]
-    start = _start_facing(scene, rng, landmark, (lm.radius + 2.5, lm.radius + 6.0), (2.0, 5.0), 10.0)
-    if start is None:
-        return None
+    landmark, lm, start = found
     away = (start[:2] - lm.position[:2]) / np.linalg.norm(start[:2] - lm.position[:2])
     end = np.array([*(start[:2] + RETREAT_DISTANCE_M * away), start[2]])
     reference = _line_facing(start, end, lm.position)
@@ -287,13 +293,10 @@ def _build_retreat(scene, rng) -> _Built:
 
 
 def _build_pass(scene, rng) -> _Built:
-    landmark = _pick_landmark(scene, rng, _SMALL_KINDS + ("building",))
-    if landmark is None:
+    found = _landmark_and_start(scene, rng, _SMALL_KINDS + ("building",), 5.0, 10.0, (2.0, 5.0), 10.0)
+    if found is None:
         return None
-    lm = scene.landmarks[landmark]
-    start = _start_facing(scene, rng, landmark, (lm.radius + 5.0, lm.radius + 10.0), (2.0, 5.0), 10.0)
-    if start is None:
-        return None
+    landmark, lm, start = found
     side = str(rng.choice(["left", "right"]))
     view = (lm.position[:2] - start[:2]) / np.linalg.norm(lm.position[:2] - start[:2])
     lane = _side_direction(view, side) * (lm.radius + PASS_CLEARANCE_M)
@@ -309,13 +312,10 @@ def _build_pass(scene, rng) -> _Built:
 
 
 def _build_turn(scene, rng) -> _Built:
-    landmark = _pick_landmark(scene, rng)
-    if landmark is None:
+    found = _landmark_and_start(scene, rng, None, 4.0, 12.0, (2.0, 5.0), 0.0)
+    if found is None:
         return None
-    lm = scene.landmarks[landmark]
-    start = _start_facing(scene, rng, landmark, (lm.radius + 4.0, lm.radius + 12.0), (2.0, 5.0), 0.0)
-    if start is None:
-        return None
+    landmark, lm, start = found
     offset = np.deg2rad(rng.uniform(30.0, 75.0)) * rng.choice([-1.0, 1.0])
     start[3] = start[3] + offset
     reference = rotation_path(start, -offset)
