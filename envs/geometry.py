@@ -62,16 +62,8 @@ def apply_waypoints(pose, deltas) -> np.ndarray:
         heading, then dyaw in radians).
     :return: (K, 4) pose after each waypoint (yaw unwrapped).
     """
-    out = np.empty((len(deltas), 4), dtype=np.float64)
-    x, y, z, yaw = (float(v) for v in pose)
-    for k, (dx, dy, dz, dyaw) in enumerate(np.asarray(deltas, dtype=np.float64)):
-        c, s = np.cos(yaw), np.sin(yaw)
-        x += c * dx - s * dy
-        y += s * dx + c * dy
-        z += dz
-        yaw += dyaw
-        out[k] = (x, y, z, yaw)
-    return out
+    pose, deltas = np.asarray(pose, dtype=np.float64), np.asarray(deltas, dtype=np.float64)
+    return apply_waypoints_batch(pose[None], deltas[None])[0]
 
 
 def apply_waypoints_batch(poses: np.ndarray, deltas: np.ndarray) -> np.ndarray:
@@ -89,16 +81,19 @@ def apply_waypoints_batch(poses: np.ndarray, deltas: np.ndarray) -> np.ndarray:
     return out
 
 
-def body_delta(pose, targets) -> np.ndarray:
-    """Body-frame waypoint deltas (dx, dy, dz, dyaw) from ``pose`` (4,) to ``targets`` (M, 4).
-
-    dyaw is the wrapped difference, so it is the short way round.
-    """
+def body_delta(poses, targets) -> np.ndarray:
+    """Body-frame waypoint deltas (dx, dy, dz, dyaw) from ``poses`` (..., 4) to ``targets`` (..., 4),
+    broadcast against each other; dyaw is the wrapped difference, so it is the short way round."""
+    poses = np.asarray(poses, dtype=np.float64)
     targets = np.asarray(targets, dtype=np.float64)
-    d = targets - np.asarray(pose, dtype=np.float64)
-    d[..., :2] = rotate_xy(d[..., :2], -pose[3])
-    d[..., 3] = wrap_angle(d[..., 3])
-    return d
+    d = targets - poses
+    c, s = np.cos(poses[..., 3]), np.sin(poses[..., 3])
+    out = np.empty(np.broadcast_shapes(poses.shape, targets.shape))
+    out[..., 0] = c * d[..., 0] + s * d[..., 1]
+    out[..., 1] = -s * d[..., 0] + c * d[..., 1]
+    out[..., 2] = d[..., 2]
+    out[..., 3] = wrap_angle(d[..., 3])
+    return out
 
 
 # ---------------------------------------------------------------------------------------- paths

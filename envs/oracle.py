@@ -15,6 +15,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from sb3_worldvln.envs.geometry import apply_waypoints, apply_waypoints_batch, body_delta
+
 # Tolerances of the reachability test, so that float round-off never turns an exact move infeasible.
 _EPS = np.array([1e-6, 1e-6, 1e-6, 1e-7])
 # Metres per radian when comparing poses that differ in yaw (rotations in place have equal positions).
@@ -65,9 +67,9 @@ class BatchOracle:
         window = np.arange(_REACH_WINDOW)
         deltas = np.zeros((len(slots), self.segment_len, 4))
         for k in range(self.segment_len):
-            arrived = np.all(np.abs(_body_delta(current, goal)) < _ARRIVED, axis=1)
+            arrived = np.all(np.abs(body_delta(current, goal)) < _ARRIVED, axis=1)
             idx = np.minimum(progress[:, None] + window, lengths[:, None] - 1)  # (n, W)
-            ahead = _body_delta(current[:, None], refs[rows[:, None], idx])  # (n, W, 4)
+            ahead = body_delta(current[:, None], refs[rows[:, None], idx])  # (n, W, 4)
             reachable = np.all(np.abs(ahead) <= self.limits + _EPS, axis=2)
             can_reach = reachable.any(axis=1)
             furthest = _REACH_WINDOW - 1 - np.argmax(reachable[:, ::-1], axis=1)
@@ -75,13 +77,13 @@ class BatchOracle:
             if not can_reach.all():
                 nearest = _nearest(refs, lengths, current, progress)
                 target = refs[rows, np.minimum(nearest + _OFF_PATH_LOOKAHEAD, lengths - 1)]
-                clipped = np.clip(_body_delta(current, target), -self.limits, self.limits)
+                clipped = np.clip(body_delta(current, target), -self.limits, self.limits)
                 step = np.where(can_reach[:, None], step, clipped)
                 progress = np.where(can_reach, progress, nearest)
             progress = np.where(can_reach & ~arrived, idx[rows, furthest], progress)
             step[arrived] = 0.0
             deltas[:, k] = step
-            current = _apply(current, step)
+            current = apply_waypoints_batch(current, step[:, None])[:, 0]
         return np.clip(deltas / self.limits, -1.0, 1.0).astype(np.float32)
 
     def _arrays(self) -> tuple[np.ndarray, np.ndarray]:
@@ -119,42 +121,17 @@ class Oracle:
         poses = [pose[None]]
         for _ in range(max_segments):
             actions = self.segment(pose)
-            executed = np.empty((len(actions), 4))
-            for k, a in enumerate(actions.astype(np.float64) * self.limits):
-                pose = _apply(pose[None], a[None])[0]
-                executed[k] = pose
+            executed = apply_waypoints(pose, actions.astype(np.float64) * self.limits)
+            pose = executed[-1]
             poses.append(executed)
             if not actions.any():
                 break
         return np.concatenate(poses)
 
 
-def _body_delta(poses: np.ndarray, targets: np.ndarray) -> np.ndarray:
-    """Body-frame (dx, dy, dz, wrapped dyaw) from ``poses`` (..., 4) to ``targets`` (..., 4)."""
-    d = targets - poses
-    c, s = np.cos(poses[..., 3]), np.sin(poses[..., 3])
-    out = np.empty(np.broadcast_shapes(poses.shape, targets.shape))
-    out[..., 0] = c * d[..., 0] + s * d[..., 1]
-    out[..., 1] = -s * d[..., 0] + c * d[..., 1]
-    out[..., 2] = d[..., 2]
-    out[..., 3] = (d[..., 3] + np.pi) % (2.0 * np.pi) - np.pi
-    return out
-
-
-def _apply(poses: np.ndarray, steps: np.ndarray) -> np.ndarray:
-    """One body-frame waypoint ``steps`` (n, 4) from ``poses`` (n, 4): translate, then turn."""
-    c, s = np.cos(poses[:, 3]), np.sin(poses[:, 3])
-    out = poses.copy()
-    out[:, 0] += c * steps[:, 0] - s * steps[:, 1]
-    out[:, 1] += s * steps[:, 0] + c * steps[:, 1]
-    out[:, 2] += steps[:, 2]
-    out[:, 3] += steps[:, 3]
-    return out
-
-
 def _nearest(refs: np.ndarray, lengths: np.ndarray, poses: np.ndarray, start: np.ndarray) -> np.ndarray:
     """Per slot, the index in ``[start, length)`` of the reference pose nearest to ``poses`` (n, 4)."""
-    d = _body_delta(poses[:, None], refs)
+    d = body_delta(poses[:, None], refs)
     cost = np.linalg.norm(d[..., :3], axis=2) + _YAW_WEIGHT_M_PER_RAD * np.abs(d[..., 3])
     j = np.arange(refs.shape[1])
     cost[(j[None] < start[:, None]) | (j[None] >= lengths[:, None])] = np.inf

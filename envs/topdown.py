@@ -7,7 +7,7 @@ from collections.abc import Sequence
 import cv2
 import numpy as np
 
-from sb3_worldvln.envs.scene import PRIM_BOX, PRIM_DISC, Scene
+from sb3_worldvln.envs.scene import PRIM_BOX, PRIM_CYLINDER, PRIM_DISC, Scene
 from sb3_worldvln.envs.tasks import get_scene
 
 _MAP_PX = 256
@@ -55,7 +55,7 @@ def draw_topdown(scene: Scene, goal: np.ndarray, paths: Sequence[tuple[np.ndarra
             a, b = px([p[0] - p[3], p[1] - p[4]])[0], px([p[0] + p[3], p[1] + p[4]])[0]
             cv2.rectangle(img, tuple(int(v) for v in a), tuple(int(v) for v in b), colour, -1)
         else:
-            radius = p[4] if kind == 1 else p[3]
+            radius = p[4] if kind == PRIM_CYLINDER else p[3]
             c = px(p[:2])[0]
             cv2.circle(img, (int(c[0]), int(c[1])), max(1, int(radius * scale)), colour, -1)
     for poses, colour in paths:
@@ -82,10 +82,10 @@ def render_overview(core, slot: int, size: int = _MAP_PX) -> np.ndarray:
 
 def _bottom_height(scene: Scene) -> np.ndarray:
     p, k = scene.prim_params, scene.prim_kind
-    return np.where(k == PRIM_BOX, p[:, 2] - p[:, 5], np.where(k == 1, p[:, 2], p[:, 2] - p[:, 3]))
+    return np.where(k == PRIM_BOX, p[:, 2] - p[:, 5], np.where(k == PRIM_CYLINDER, p[:, 2], p[:, 2] - p[:, 3]))
 
 
 def _top_height(scene: Scene) -> np.ndarray:
     p, k = scene.prim_params, scene.prim_kind
-    top = np.where(k == PRIM_BOX, p[:, 2] + p[:, 5], np.where(k == 1, p[:, 3], p[:, 2] + p[:, 3]))
+    top = np.where(k == PRIM_BOX, p[:, 2] + p[:, 5], np.where(k == PRIM_CYLINDER, p[:, 3], p[:, 2] + p[:, 3]))
     return np.where(k == PRIM_DISC, p[:, 2], top)
