@@ -110,6 +110,8 @@ class WorldVLNPolicy(ActorCriticPolicy):
         if use_sde:
             raise ValueError("WorldVLNPolicy does not support gSDE (use_sde=True)")
         self.config = config_for_spaces(observation_space, action_space, preset, **config_overrides)
+        if latent_sampling and self.config.direct_mapping:
+            raise ValueError("latent_sampling=True needs predicted latents; direct_mapping=True predicts none")
         self.preset = preset
         self.config_overrides = config_overrides
         self.latent_sampling = latent_sampling
@@ -179,8 +181,17 @@ class WorldVLNPolicy(ActorCriticPolicy):
             return "expected"
         return "argmax" if deterministic else "sample"
 
+    def _next_clip(
+        self, ctx: ObservationContext, mode: str, tokens: list[torch.Tensor] | None = None
+    ) -> ClipPrediction:
+        """The predicted next clip (``WorldModel.predict_clip``), or the held current latent of the
+        direct-mapping variant."""
+        if self.config.direct_mapping:
+            return self.world_model.hold_clip(ctx.cache, ctx.last_latent)
+        return self.world_model.predict_clip(ctx.cache, self.quantizer, mode, tokens=tokens)
+
     def _action_distribution(self, ctx: ObservationContext, pred: ClipPrediction) -> Distribution:
-        output = self.action_decoder(ctx.last_latent, pred.latent)
+        output = self.action_decoder(ctx.last_latent, pred.latent, pred.world_state)
         if isinstance(self.action_dist, BinnedCategoricalDistribution):
             return self.action_dist.proba_distribution(output)
         return self.action_dist.proba_distribution(output.flatten(1), self.log_std)
@@ -203,7 +214,7 @@ class WorldVLNPolicy(ActorCriticPolicy):
     def sample_segment(self, obs: PyTorchObs, deterministic: bool = False) -> SegmentSample:
         """Predict the next latent, decode and choose a (K, A) action, with every log-probability."""
         ctx = self.encode_observation(obs)
-        pred = self.world_model.predict_clip(ctx.cache, self.quantizer, self._latent_mode(deterministic))
+        pred = self._next_clip(ctx, self._latent_mode(deterministic))
         dist = self._action_distribution(ctx, pred)
         flat_actions = dist.get_actions(deterministic=deterministic)
         action_log_prob = dist.log_prob(flat_actions)
@@ -232,9 +243,9 @@ class WorldVLNPolicy(ActorCriticPolicy):
             if latent_tokens is None:
                 raise ValueError("latent_sampling=True: pass the sampled latent_tokens to re-evaluate a segment")
             tokens = self.unflatten_tokens(latent_tokens)
-            pred = self.world_model.predict_clip(ctx.cache, self.quantizer, "sample", tokens=tokens)
+            pred = self._next_clip(ctx, "sample", tokens=tokens)
         else:
-            pred = self.world_model.predict_clip(ctx.cache, self.quantizer, "expected")
+            pred = self._next_clip(ctx, "expected")
         dist = self._action_distribution(ctx, pred)
         action_log_prob = dist.log_prob(actions.reshape(actions.shape[0], -1))
         latent_log_prob = pred.log_prob if self.latent_sampling else torch.zeros_like(action_log_prob)
@@ -298,8 +309,7 @@ class WorldVLNPolicy(ActorCriticPolicy):
     def get_distribution(self, obs: PyTorchObs) -> Distribution:
         """The action distribution given the deterministic latent (expected, or argmax tokens)."""
         ctx = self.encode_observation(obs)
-        pred = self.world_model.predict_clip(ctx.cache, self.quantizer, self._latent_mode(True))
-        return self._action_distribution(ctx, pred)
+        return self._action_distribution(ctx, self._next_clip(ctx, self._latent_mode(True)))
 
     def predict_values(self, obs: PyTorchObs) -> torch.Tensor:
         return self.value_net(self.encode_observation(obs).features)

@@ -104,7 +104,9 @@ def test_sampled_actions_map_back_to_their_bins():
 
 
 # ---------------------------------------------------------------------------------------- policy
-@pytest.mark.parametrize("kw", [dict(), dict(action_head="gaussian"), dict(latent_sampling=True)])
+@pytest.mark.parametrize(
+    "kw", [dict(), dict(action_head="gaussian"), dict(latent_sampling=True), dict(direct_mapping=True)]
+)
 def test_forward_shapes_and_log_probs(kw):
     policy = _policy(**kw)
     obs = _obs_batch()
@@ -126,6 +128,40 @@ def test_forward_shapes_and_log_probs(kw):
         values, lp, entropy = policy.evaluate_actions(obs, sample.actions.flatten(1))
         torch.testing.assert_close(lp, sample.log_prob, rtol=0, atol=1e-4)
         assert entropy.shape == (3,)
+
+
+def test_direct_mapping_decides_from_the_current_latent_without_predicting():
+    policy = _policy(direct_mapping=True)
+    obs = _obs_batch()
+    ctx = policy.encode_observation(obs)
+    clip = policy._next_clip(ctx, "expected")
+    # The held clip is the newest observed latent repeated; the world state is the pooled context.
+    for t in range(clip.latent.shape[1]):
+        torch.testing.assert_close(clip.latent[:, t], ctx.last_latent[:, 0])
+    torch.testing.assert_close(clip.world_state, ctx.features)
+    # Its actions do not depend on the world model's token head (it is never consulted).
+    before = policy(obs, deterministic=True)[0]
+    with torch.no_grad():
+        policy.world_model.head.weight.add_(1.0)
+    torch.testing.assert_close(policy(obs, deterministic=True)[0], before)
+    with pytest.raises(ValueError, match="direct_mapping=True predicts none"):
+        _policy(direct_mapping=True, latent_sampling=True)
+    with pytest.raises(ValueError, match="decoder_world_state=True"):
+        _policy(direct_mapping=True, decoder_world_state=False)
+
+
+def test_decoder_reads_the_world_state_of_the_prediction():
+    policy = _policy()
+    obs = _obs_batch()
+    ctx = policy.encode_observation(obs)
+    pred = policy._next_clip(ctx, "expected")
+    assert pred.world_state.shape == (3, policy.config.wm_width)
+    with torch.no_grad():
+        policy.action_decoder.world_state_in.weight.normal_()
+    # Same latent, different world state -> different action distribution.
+    a = policy.action_decoder(ctx.last_latent, pred.latent, pred.world_state)
+    b = policy.action_decoder(ctx.last_latent, pred.latent, torch.zeros_like(pred.world_state))
+    assert not torch.allclose(a, b)
 
 
 def test_latent_tokens_round_trip():

@@ -133,7 +133,9 @@ class ActionDecoder(_Backbone):
     """Decodes a segment's latent into K x A actions.
 
     Input: the last observed latent frame (the frames just before the segment) and the segment's
-    (predicted or real) latent clip, both (B, t, C, h, w).
+    (predicted or real) latent clip, both (B, t, C, h, w), and with ``config.decoder_world_state`` the
+    world model's hidden state at the prediction (B, wm_width), added to every token. Its projection
+    starts at zero, so a decoder initialised from the teacher computes the teacher's function at first.
     """
 
     def __init__(self, config: WorldVLNConfig) -> None:
@@ -142,6 +144,10 @@ class ActionDecoder(_Backbone):
         self.embed_conv = nn.Sequential(nn.Conv2d(config.latent_dim, d, 3, padding=1), nn.GELU())
         self.upsample = nn.Conv2d(d, d * r, 1)  # one latent frame -> r frame feature maps
         self.project = nn.Conv2d(d, d, p, stride=p)
+        self.world_state_in = nn.Linear(config.wm_width, d) if config.decoder_world_state else None
+        if self.world_state_in is not None:
+            nn.init.zeros_(self.world_state_in.weight)
+            nn.init.zeros_(self.world_state_in.bias)
 
     def embed(self, context_latent: torch.Tensor, clip_latent: torch.Tensor) -> torch.Tensor:
         """Vision embedding: (B, 1, C, h, w) and (B, T_lat, C, h, w) -> (B, K + 1, P, D) tokens."""
@@ -154,9 +160,19 @@ class ActionDecoder(_Backbone):
         x = x.view(b, t * r, d, -1).transpose(2, 3)
         return x[:, -(self.config.segment_len + 1) :]
 
-    def forward(self, context_latent: torch.Tensor, clip_latent: torch.Tensor) -> torch.Tensor:
-        """(B, K, A, n_bins) logits (categorical head) or (B, K, A) means (Gaussian head)."""
-        return self.head_output(self.features(self.embed(context_latent, clip_latent)))
+    def forward(
+        self, context_latent: torch.Tensor, clip_latent: torch.Tensor, world_state: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """(B, K, A, n_bins) logits (categorical head) or (B, K, A) means (Gaussian head).
+
+        :param world_state: (B, wm_width), required when ``config.decoder_world_state``.
+        """
+        tokens = self.embed(context_latent, clip_latent)
+        if self.world_state_in is not None:
+            if world_state is None:
+                raise ValueError("this decoder reads the world model's state (decoder_world_state=True); pass it")
+            tokens = tokens + self.world_state_in(world_state)[:, None, None]
+        return self.head_output(self.features(tokens))
 
     def load_teacher_backbone(self, teacher: VideoActionTeacher) -> None:
         """Initialise the blocks, norm and head from a trained teacher of the same config."""

@@ -51,6 +51,11 @@ class WorldVLNConfig:
     :param max_clips: clips per sequence the clip-position table holds (first frame included).
     :param full_sequence: the paper's ablation: every target clip is predicted from the instruction,
         state and first frame only (real observations after the first frame never enter the context).
+    :param direct_mapping: the direct-mapping (VLA) variant of the comparison: nothing about the future
+        is predicted; the action decoder reads the last observed latent held still in place of a
+        predicted clip, and the world model's pooled context features as its world state (requires
+        ``decoder_world_state``; stage 1 then trains no L_wm). Same tokenizer, text encoder and action
+        head as the world-action model.
     :param temperature: token sampling temperature (> 0).
     :param top_k: sample among the k most likely tokens (0 = all).
 
@@ -60,6 +65,10 @@ class WorldVLNConfig:
         (the teacher uses the same sizes so its blocks can initialise the decoder's).
     :param decoder_patch: latent cells per side of one decoder token (the teacher's patch is
         ``decoder_patch * spatial_downsample`` pixels, so both see the same token grid).
+    :param decoder_world_state: the decoder also reads the world model's final hidden state at the
+        predicted clip (pooled, added to every decoder token through a zero-initialised projection).
+        Without it the instruction reaches the actions only through the predicted code vectors, and
+        stage 1 on this CPU stayed near 0% SR even on text-only classes (Shift, Rotate); see README.
     :param action_head: ``"categorical"`` (bins per action value, the default) or ``"gaussian"``.
     :param n_bins: equal bins over [-1, 1] per action value (odd, so one bin is centred on 0).
     :param hl_gauss_sigma: HL-Gauss soft target width, in bin widths.
@@ -94,6 +103,7 @@ class WorldVLNConfig:
     wm_heads: int = 4
     max_clips: int = 8
     full_sequence: bool = False
+    direct_mapping: bool = False
     temperature: float = 1.0
     top_k: int = 0
 
@@ -101,6 +111,7 @@ class WorldVLNConfig:
     decoder_layers: int = 2
     decoder_heads: int = 4
     decoder_patch: int = 2
+    decoder_world_state: bool = True
     action_head: str = "categorical"
     n_bins: int = 21
     hl_gauss_sigma: float = 0.75
@@ -164,6 +175,13 @@ class WorldVLNConfig:
             raise ValueError(
                 f"max_clips={self.max_clips} is too small: the policy's window holds "
                 f"{self.num_context_clips + 1} clips (first frame, context clips, target)"
+            )
+        if self.direct_mapping and self.full_sequence:
+            raise ValueError("direct_mapping=True predicts no clips, so full_sequence=True has no meaning; set one")
+        if self.direct_mapping and not self.decoder_world_state:
+            raise ValueError(
+                "direct_mapping=True needs decoder_world_state=True: the held latent carries no instruction, "
+                "so the decoder would never see the text"
             )
         if not self.temperature > 0:
             raise ValueError(f"temperature={self.temperature} must be > 0")

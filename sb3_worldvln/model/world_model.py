@@ -81,12 +81,33 @@ class ClipPrediction:
     :param log_prob: (B,) summed log-probability of ``tokens`` under the sampling distribution
         (temperature and top-k applied), or None in ``"expected"`` mode.
     :param logits: per scale (B, T_lat, rows, cols, V) raw logits.
+    :param world_state: (B, wm_width) the world model's state at the prediction, which the action
+        decoder reads (``config.decoder_world_state``): the pooled context features plus the final
+        hidden states of the finest scale's block averaged over its tokens.
     """
 
     latent: torch.Tensor
     tokens: list[torch.Tensor]
     log_prob: torch.Tensor | None
     logits: list[torch.Tensor]
+    world_state: torch.Tensor
+
+
+@dataclass
+class TeacherForced:
+    """Output of :meth:`WorldModel.teacher_forced`.
+
+    :param logits: per clip 1.., per scale (B, t_c, rows_s, cols_s, V).
+    :param world_state: (B, wm_width) the world state at the last clip, as
+        :attr:`ClipPrediction.world_state` defines it (here from ground-truth coarser scales).
+    :param context: the cache :meth:`WorldModel.context` builds from the same observed clips (the
+        prefix and summary positions of this pass, whose outputs never see a pred block), ready for
+        :meth:`WorldModel.predict_clip` of the last clip without a second context pass.
+    """
+
+    logits: list[list[torch.Tensor]]
+    world_state: torch.Tensor
+    context: WorldModelCache
 
 
 class WorldModel(nn.Module):
@@ -191,21 +212,21 @@ class WorldModel(nn.Module):
         return self.norm(x), kv, keys_meta, keys_valid
 
     # --------------------------------------------------------------------------------------- training
-    def forward(
+    def teacher_forced(
         self,
         text: torch.Tensor,
         text_mask: torch.Tensor,
         state: torch.Tensor | None,
         clips: list[list[torch.Tensor]],
         quantizer: MultiScaleQuantizer,
-    ) -> list[list[torch.Tensor]]:
-        """Teacher-forced logits of every clip after the first, in one pass.
+    ) -> TeacherForced:
+        """Teacher-forced logits of every clip after the first, in one pass, and the world state at
+        the last clip (what the action decoder reads when trained on ground-truth latents).
 
         :param text: (B, L, text_width) from the :class:`TextEncoder`; ``text_mask`` (B, L) bool.
         :param state: (B, state_dim) or None when ``state_dim == 0``.
         :param clips: ground-truth tokens per clip, per scale (B, t_c, rows_s, cols_s) int64; clip 0 is
             the first frame (t = 1), the others have ``clip_latent_frames`` latent frames.
-        :return: per clip 1.., per scale (B, t_c, rows_s, cols_s, V) logits.
         """
         if not 2 <= len(clips) <= self.config.max_clips:
             raise ValueError(f"need 2 to max_clips={self.config.max_clips} clips, got {len(clips)}")
@@ -230,7 +251,8 @@ class WorldModel(nn.Module):
                 metas.append(mb)
         x = torch.cat(xs, 1)
         meta = _Meta.cat(metas)
-        out, _, _, _ = self._run(x, meta, _pad_valid(valid, x.shape[1]))
+        key_valid = _pad_valid(valid, x.shape[1])
+        out, kv, _, _ = self._run(x, meta, key_valid)
         logits = self.head(out[:, meta.kind == PRED])
         result: list[list[torch.Tensor]] = [[] for _ in clips[1:]]
         offset = 0
@@ -238,7 +260,29 @@ class WorldModel(nn.Module):
             n = shape[1] * shape[2] * shape[3]
             result[c - 1].append(logits[:, offset : offset + n].reshape(*shape, -1))
             offset += n
-        return result
+        # The last clip's context is exactly what :meth:`context` caches: the prefix and every summary.
+        observed = meta.kind != PRED
+        weights = (observed[None] & key_valid).float()[..., None]
+        features = (out * weights).sum(1) / weights.sum(1)
+        finest = (meta.clip == len(clips) - 1) & (meta.kind == PRED) & (meta.scale == self.num_scales - 1)
+        cache = WorldModelCache(
+            [(k[:, :, observed], v[:, :, observed]) for k, v in kv],
+            _Meta(meta.clip[observed], meta.kind[observed], meta.scale[observed]),
+            key_valid[:, observed], features, target_clip=len(clips) - 1,
+        )
+        return TeacherForced(result, features + out[:, finest].mean(1), cache)
+
+    def forward(
+        self,
+        text: torch.Tensor,
+        text_mask: torch.Tensor,
+        state: torch.Tensor | None,
+        clips: list[list[torch.Tensor]],
+        quantizer: MultiScaleQuantizer,
+    ) -> list[list[torch.Tensor]]:
+        """Teacher-forced logits (see :meth:`teacher_forced`): per clip 1.., per scale
+        (B, t_c, rows_s, cols_s, V)."""
+        return self.teacher_forced(text, text_mask, state, clips, quantizer).logits
 
     def loss(
         self,
@@ -249,10 +293,7 @@ class WorldModel(nn.Module):
         quantizer: MultiScaleQuantizer,
     ) -> torch.Tensor:
         """L_wm: mean cross-entropy (nats per token) of the ground-truth tokens of clips 1.."""
-        logits = self(text, text_mask, state, clips, quantizer)
-        flat_logits = torch.cat([lg.reshape(-1, lg.shape[-1]) for clip in logits for lg in clip])
-        targets = torch.cat([ids.reshape(-1) for clip in clips[1:] for ids in clip])
-        return F.cross_entropy(flat_logits, targets)
+        return token_loss(self(text, text_mask, state, clips, quantizer), clips)
 
     # -------------------------------------------------------------------------------------- inference
     def context(
@@ -281,10 +322,10 @@ class WorldModel(nn.Module):
         return WorldModelCache(kv, meta, valid, features, target_clip=len(latents))
 
     def _step(self, cache: WorldModelCache, x: torch.Tensor, meta: _Meta) -> torch.Tensor:
-        """Append a pred block to ``cache`` (in place) and return its logits (B, n, V)."""
+        """Append a pred block to ``cache`` (in place) and return its final hidden states (B, n, D)."""
         valid = torch.ones(x.shape[0], x.shape[1], dtype=torch.bool, device=x.device)
         out, cache.kv, cache.meta, cache.key_valid = self._run(x, meta, valid, cache)
-        return self.head(out)
+        return out
 
     def predict_clip(
         self,
@@ -312,7 +353,8 @@ class WorldModel(nn.Module):
         for s, (rows, cols) in enumerate(self.config.scale_grids):
             inp = None if s == 0 else quantizer.downsample(f_hat, s).view(b, t, -1, rows, cols)
             x, meta = self._pred(c, s, inp, b, t, f_hat.device)
-            logits = self._step(cache, x, meta).view(b * t, rows, cols, -1)
+            hidden = self._step(cache, x, meta)
+            logits = self.head(hidden).view(b * t, rows, cols, -1)
             logp = sampling_log_probs(logits, self.config.temperature, self.config.top_k)
             if tokens is not None:
                 ids = tokens[s].flatten(0, 1)
@@ -331,7 +373,26 @@ class WorldModel(nn.Module):
             all_logits.append(logits.view(b, t, rows, cols, -1))
         latent = f_hat.view(b, t, *f_hat.shape[1:])
         log_prob = None if mode == "expected" and tokens is None else log_prob
-        return ClipPrediction(latent, chosen, log_prob, all_logits)
+        return ClipPrediction(latent, chosen, log_prob, all_logits, cache.features + hidden.mean(1))
+
+    def hold_clip(self, cache: WorldModelCache, last_latent: torch.Tensor) -> ClipPrediction:
+        """The direct-mapping stand-in for :meth:`predict_clip` (``config.direct_mapping``): no future is
+        predicted; the clip is the last observed latent frame held still and the world state is the
+        pooled context features alone. Tokens are zeros and the log-probability is None (nothing sampled).
+
+        :param last_latent: (B, 1, C, h, w) newest observed latent frame.
+        """
+        b, t = last_latent.shape[0], self.config.clip_latent_frames
+        tokens = [torch.zeros(b, t, rows, cols, dtype=torch.long, device=last_latent.device)
+                  for rows, cols in self.config.scale_grids]
+        return ClipPrediction(last_latent.expand(-1, t, -1, -1, -1), tokens, None, [], cache.features)
+
+
+def token_loss(logits: list[list[torch.Tensor]], clips: list[list[torch.Tensor]]) -> torch.Tensor:
+    """L_wm from teacher-forced ``logits`` (per clip 1.., per scale) and the ground-truth ``clips``."""
+    flat_logits = torch.cat([lg.reshape(-1, lg.shape[-1]) for clip in logits for lg in clip])
+    targets = torch.cat([ids.reshape(-1) for clip in clips[1:] for ids in clip])
+    return F.cross_entropy(flat_logits, targets)
 
 
 def sampling_log_probs(logits: torch.Tensor, temperature: float, top_k: int) -> torch.Tensor:

@@ -49,8 +49,23 @@ def test_shapes(kw):
     frames = torch.randint(0, 256, (3, k + 1, 32, 32, 3), dtype=torch.uint8)
     assert teacher.embed(frames).shape == tokens.shape
     expected = (3, k, a, config.n_bins) if config.action_head == "categorical" else (3, k, a)
-    assert dec(context, clip).shape == expected and teacher(frames).shape == expected
-    assert dec.deterministic_action(dec(context, clip)).shape == (3, k, a)
+    world_state = torch.randn(3, config.wm_width)
+    assert dec(context, clip, world_state).shape == expected and teacher(frames).shape == expected
+    assert dec.deterministic_action(dec(context, clip, world_state)).shape == (3, k, a)
+    with pytest.raises(ValueError, match="world model's state"):
+        dec(context, clip)
+
+
+def test_world_state_projection_starts_at_zero_and_is_optional():
+    config = make_config("tiny", height=32, width=32)
+    dec = ActionDecoder(config)
+    context = torch.randn(2, 1, config.latent_dim, 4, 4)
+    clip = torch.randn(2, config.clip_latent_frames, config.latent_dim, 4, 4)
+    # Zero-initialised: a decoder fresh from the teacher computes the teacher's function at first.
+    torch.testing.assert_close(dec(context, clip, torch.randn(2, config.wm_width)),
+                               dec(context, clip, torch.randn(2, config.wm_width)))
+    plain = ActionDecoder(make_config("tiny", height=32, width=32, decoder_world_state=False))
+    assert plain.world_state_in is None and plain(context, clip).shape == dec(context, clip, torch.zeros(2, 32)).shape
 
 
 def test_teacher_backbone_transfers_to_the_decoder():
@@ -72,10 +87,31 @@ def test_categorical_decoder_learns_opposite_signs():
     context = torch.zeros(2, 1, config.latent_dim, 4, 4)
     actions = torch.tensor([1.0, -1.0]).view(2, 1, 1).expand(2, config.segment_len, 1)
     opt = torch.optim.Adam(dec.parameters(), lr=3e-3)
+    world_state = torch.zeros(2, config.wm_width)
     for _ in range(40):
-        loss = dec.action_loss(dec(context, clip), actions)
+        loss = dec.action_loss(dec(context, clip, world_state), actions)
         opt.zero_grad()
         loss.backward()
         opt.step()
-    pred = dec.deterministic_action(dec(context, clip))
+    pred = dec.deterministic_action(dec(context, clip, world_state))
+    assert (pred[0] > 0.7).all() and (pred[1] < -0.7).all(), pred.squeeze(-1)
+
+
+def test_world_state_alone_carries_the_instruction():
+    """Identical latents, opposite targets: only the world state tells them apart (e.g. "left" vs
+    "right" with the same view), and the decoder learns both through it."""
+    torch.manual_seed(0)
+    config = make_config("tiny", height=32, width=32, action_dim=1)
+    dec = ActionDecoder(config)
+    clip = torch.randn(1, config.clip_latent_frames, config.latent_dim, 4, 4).expand(2, -1, -1, -1, -1)
+    context = torch.zeros(2, 1, config.latent_dim, 4, 4)
+    world_state = torch.randn(2, config.wm_width)
+    actions = torch.tensor([1.0, -1.0]).view(2, 1, 1).expand(2, config.segment_len, 1)
+    opt = torch.optim.Adam(dec.parameters(), lr=3e-3)
+    for _ in range(60):
+        loss = dec.action_loss(dec(context, clip, world_state), actions)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    pred = dec.deterministic_action(dec(context, clip, world_state))
     assert (pred[0] > 0.7).all() and (pred[1] < -0.7).all(), pred.squeeze(-1)

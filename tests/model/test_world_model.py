@@ -109,6 +109,13 @@ def test_kv_cache_decoding_equals_full_recompute(full_sequence):
     cache = wm.context(text, mask, state, [_latent(quantizer, c) for c in clips[:2]])
     forced = wm.predict_clip(cache, quantizer, tokens=pred.tokens)
     torch.testing.assert_close(forced.log_prob, pred.log_prob, rtol=0, atol=1e-5)
+    # The teacher-forced world state is the one the cached decoder computes from the same tokens.
+    teacher = wm.teacher_forced(text, mask, state, [clips[0], clips[1], pred.tokens], quantizer)
+    torch.testing.assert_close(teacher.world_state, forced.world_state, rtol=0, atol=1e-5)
+    # Its context cache is the one context() builds: decoding from it gives the same clip.
+    again = wm.predict_clip(teacher.context, quantizer, tokens=pred.tokens)
+    torch.testing.assert_close(again.log_prob, pred.log_prob, rtol=0, atol=1e-4)
+    torch.testing.assert_close(again.world_state, forced.world_state, rtol=0, atol=1e-5)
 
 
 def test_expected_mode_is_deterministic_and_differentiable():
