@@ -6,11 +6,13 @@ evaluates on the validation split. Results are appended to the JSON file after e
     python benchmarks/sft_curve.py --demos DEMO_DIR --out RUN_DIR --json sft_curve.json \
         --runs tiny:5 tiny:5:gt tiny:5:teacher small:10
 
-A run is ``preset:minutes[:variant]``; variants: ``default`` (:class:`SFTConfig` defaults: teacher and
-alignment phases, decoder on the world model's predicted latents with L_act also training the world
-model), ``noteacher`` (the same without the teacher), ``gt`` (no teacher, decoder on ground-truth
-latents only: the paper's L_act), ``both``, ``nograd`` (no teacher, predicted latents without L_act
-gradient into the world model), ``teacher`` (= default), ``lr2e-3`` (default at 4x the learning rate).
+A run is ``preset:minutes[:variant]``; variants: ``default`` (:class:`SFTConfig` defaults),
+``noteacher`` (the same without the teacher and alignment phases), ``gt`` (no teacher, decoder on
+ground-truth latents only: the paper's L_act), ``predicted`` (decoder on the world model's predicted
+latents, L_act also training the world model), ``both`` (the two action losses averaged), ``nograd``
+(no teacher, predicted latents without L_act gradient into the world model), ``teacher`` (= default),
+``lr2e-3``, ``noworldstate`` (the decoder reads only latents, not the world model's state), ``direct``
+(the direct-mapping variant).
 """
 
 from __future__ import annotations
@@ -25,10 +27,13 @@ VARIANTS = {
     "default": {},
     "noteacher": {"teacher": False},
     "gt": {"decoder_latents": "gt", "teacher": False},
-    "both": {"decoder_latents": "both", "teacher": False},
+    "both": {"decoder_latents": "both"},
+    "predicted": {"decoder_latents": "predicted"},
     "nograd": {"predicted_grad": False, "teacher": False},
     "teacher": {"teacher": True},
     "lr2e-3": {"lr": 2e-3},
+    "noworldstate": {"model_overrides": {"decoder_world_state": False}},
+    "direct": {"model_overrides": {"direct_mapping": True}},
 }
 CLASSES = ("approach", "retreat", "pass", "land", "turn", "move", "shift", "rotate", "surround", "ascend_descend")
 

@@ -14,6 +14,8 @@ from sb3_worldvln.evaluation import SUITE_ALIASES
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from sb3_worldvln.sft.train import SFTConfig
+
     parser.add_argument("--suite", default="uavflow", choices=sorted(SUITE_ALIASES))
     parser.add_argument("--out", required=True, help="run folder: demos/, checkpoint.pt, tokens.npz, tb/, model.zip")
     parser.add_argument("--demos", default=None, help="demonstration folder (default OUT/demos)")
@@ -26,8 +28,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--minutes", type=float, default=10.0, help="training wall-clock budget (all phases)")
     parser.add_argument("--preset", default="small", choices=("tiny", "small", "base"))
     parser.add_argument("--batch-size", type=int, default=32)
-    parser.add_argument("--lr", type=float, default=5e-4)
-    parser.add_argument("--decoder-latents", default="predicted", choices=("gt", "predicted", "both"),
+    parser.add_argument("--lr", type=float, default=SFTConfig.lr)
+    parser.add_argument("--decoder-latents", default=SFTConfig.decoder_latents, choices=("gt", "predicted", "both"),
                         help="what the action decoder trains on: ground-truth or the world model's predicted latents")
     parser.add_argument("--no-predicted-grad", action="store_true",
                         help="L_act on predicted latents does not train the world model")

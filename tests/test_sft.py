@@ -134,6 +134,24 @@ def test_main_steps_reduce_the_loss_on_a_fixed_batch(demos, tmp_path, decoder_la
     assert after["act"] < 0.8 * before["act"]
 
 
+def test_direct_mapping_trains_the_action_loss_only(demos, tmp_path):
+    torch.manual_seed(0)
+    config = _config(lr=3e-3, max_steps=dict(tokenizer=2, main=0), model_overrides={"direct_mapping": True})
+    trainer = Trainer(DemoData(demos), tmp_path, config, progress=False)
+    trainer.run()
+    index = np.arange(8)
+    with torch.no_grad():
+        before = {k: float(v) for k, v in trainer.main_losses(index).items()}
+    head = trainer.world_model.head.weight.detach().clone()
+    for _ in range(20):
+        trainer.main_step(index)
+    with torch.no_grad():
+        after = {k: float(v) for k, v in trainer.main_losses(index).items()}
+    assert before["wm"] == after["wm"] == 0.0 and "act_gt" not in after
+    assert after["act"] < 0.8 * before["act"]
+    torch.testing.assert_close(trainer.world_model.head.weight, head)  # no token prediction is trained
+
+
 def test_tokenizer_phase_reduces_reconstruction_error_and_freezes_the_tokenizer(demos, tmp_path):
     torch.manual_seed(0)
     trainer = Trainer(DemoData(demos), tmp_path, _config(lr=3e-3, max_steps=dict(tokenizer=0, main=0)),

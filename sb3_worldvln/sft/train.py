@@ -37,6 +37,7 @@ from torch import nn
 
 from sb3_worldvln.io import atomic_write_bytes, atomic_write_text
 from sb3_worldvln.model.action_decoder import VideoActionTeacher, alignment_loss
+from sb3_worldvln.model.world_model import token_loss
 from sb3_worldvln.sft.data import DemoData, TokenCache
 
 PHASES = ("tokenizer", "cache", "teacher", "align", "main")
@@ -84,7 +85,7 @@ class SFTConfig:
     batch_size: int = 32
     tokenizer_batch_size: int = 16
     tokenizer_lr: float = 3e-3
-    lr: float = 5e-4
+    lr: float = 2e-3
     weight_decay: float = 0.01
     grad_clip: float = 1.0
     wm_weight: float = 1.0
@@ -381,33 +382,33 @@ class Trainer:
         split = self.policy.extractor.split_clips
         clips = [list(c) for c in zip(*(split(t) for t in tokens))]
         quantizer = self.tokenizer.quantizer
-        l_wm = self.world_model.loss(text, mask, state, clips, quantizer)
+        direct = self.mconfig.direct_mapping
         with torch.no_grad():
             latents = self.tokenizer.embed(tokens)  # (B, T_lat, C, h, w) ground-truth quantised latents
         last, target = latents[:, -self.k_lat - 1 : -self.k_lat], latents[:, -self.k_lat :]
         actions = torch.from_numpy(self.data.expert_action[index])
-        out = {"wm": l_wm}
         act_terms = []
-        if cfg.decoder_latents in ("gt", "both"):
-            out["act_gt"] = self.decoder.action_loss(self.decoder(last, target), actions)
-            act_terms.append(out["act_gt"])
-        if cfg.decoder_latents in ("predicted", "both"):
-            observed = split(latents[:, : -self.k_lat])
-            if cfg.predicted_grad:
-                pred = self._predict(text, mask, state, observed)
-            else:
-                with torch.no_grad():
-                    pred = self._predict(text, mask, state, observed)
-            out["act_pred"] = self.decoder.action_loss(self.decoder(last, pred), actions)
+        if direct:
+            out = {"wm": torch.zeros(())}
+        else:
+            # One pass gives L_wm and the world state the decoder reads beside the ground-truth latent.
+            forced = self.world_model.teacher_forced(text, mask, state, clips, quantizer)
+            out = {"wm": token_loss(forced.logits, clips)}
+            if cfg.decoder_latents in ("gt", "both"):
+                out["act_gt"] = self.decoder.action_loss(self.decoder(last, target, forced.world_state), actions)
+                act_terms.append(out["act_gt"])
+        if cfg.decoder_latents in ("predicted", "both") or direct:
+            with torch.set_grad_enabled(cfg.predicted_grad or direct):
+                if direct:
+                    context = self.world_model.context(text, mask, state, split(latents[:, : -self.k_lat]))
+                    pred = self.world_model.hold_clip(context, last)
+                else:  # what the policy decodes at inference, from the context cache of the same pass
+                    pred = self.world_model.predict_clip(forced.context, quantizer, "expected")
+            out["act_pred"] = self.decoder.action_loss(self.decoder(last, pred.latent, pred.world_state), actions)
             act_terms.append(out["act_pred"])
         out["act"] = sum(act_terms) / len(act_terms)
-        out["loss"] = cfg.wm_weight * l_wm + cfg.act_weight * out["act"]
+        out["loss"] = cfg.wm_weight * out["wm"] + cfg.act_weight * out["act"]
         return out
-
-    def _predict(self, text, mask, state, observed: list[torch.Tensor]) -> torch.Tensor:
-        """The latent the policy decodes at inference: ``predict_clip`` in ``"expected"`` mode."""
-        cache = self.world_model.context(text, mask, state, observed)
-        return self.world_model.predict_clip(cache, self.tokenizer.quantizer, "expected").latent
 
     # ---------------------------------------------------------------------------------- output
     def evaluate(self, episodes: int, split: str = "val") -> dict:
