@@ -15,6 +15,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("sb3_worldvln.demo", "the main job: end-to-end demo on the embedded simulator"),
     "bench": ("sb3_worldvln.bench", "benchmarks: render, env, policy throughput"),
     "sft": ("sb3_worldvln.sft_cli", "stage 1: oracle demonstrations, then supervised training to an SB3 zip"),
+    "compare": ("sb3_worldvln.compare", "WorldVLN vs direct mapping vs PPO at equal env-step budgets, with a report"),
     "imagine": ("sb3_worldvln.imagine", "imagination probe: predicted latents decoded beside the real frames"),
     "fly": ("sb3_worldvln.fly", "fly a policy on a real or simulated (--dry-run) vehicle over MAVLink"),
     "sim-vehicle": ("sb3_worldvln.envs.mavlink.sim_cli", "run a simulated PX4/ArduPilot MAVLink vehicle"),

@@ -1,53 +1,68 @@
-"""``sb3-worldvln demo``: the simulator end to end in about a minute.
+"""``sb3-worldvln demo``: the main job, end to end on the embedded simulator.
 
-Builds the batched envs of both suites, runs the oracle, hover and random policies over episodes of
-the test splits, prints the paper-style SR tables and writes, into ``--out``: ``results.json``,
-``report.md``, ``frames.png`` (what the policy sees) and ``trajectories.png`` (top-down paths).
+Collects oracle demonstrations, trains a tiny WorldVLN policy with stage 1 (supervised), runs a
+short GRPO stage from it and a PPO ``MultiInputPolicy`` baseline with the same environment-segment
+budget, evaluates all of them beside the oracle, hover and random baselines on the UAVFlow test split,
+and writes into ``--out``: ``model.zip`` (the final GRPO model: ``GRPO.load`` and ``sb3-worldvln eval``
+read it), ``report.md``, ``results.json``, ``curves.png`` (validation SR against environment
+segments), ``frames.png`` (what the policy sees) and ``trajectories.png`` (top-down paths). It is a
+small :mod:`sb3_worldvln.compare` run; ``--full`` runs the full comparison behind the README's
+figures (every method, three seeds) and ``--smoke`` a seconds-long check of the whole pipeline.
+Interrupted runs resume: finished parts in ``--out`` are reused.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import os
+import shutil
 import time
 
 import cv2
 import numpy as np
 
-from sb3_worldvln import evaluation as ev
+from sb3_worldvln.compare import METHODS, CompareConfig, Comparison, format_report
 from sb3_worldvln.envs.aerial_vln import AerialVLNEnv
 from sb3_worldvln.envs.tasks import get_scene
 from sb3_worldvln.envs.topdown import AGENT_RGB, OTHER_RGB, REFERENCE_RGB, draw_topdown
-from sb3_worldvln.io import atomic_write_bytes, atomic_write_text
+from sb3_worldvln.io import atomic_write_bytes
 
 SUITES = ("uavflow", "indoor")
+DEMO_METHODS = ("sft", "sft_grpo", "ppo_mlp")
+MODES = {
+    # About 6 minutes on a 2-core CPU, peak memory about 1 GB.
+    "default": CompareConfig(methods=DEMO_METHODS, seeds=(0,), demo_episodes=1000, sft_minutes=4.0,
+                             rl_timesteps=3072, eval_episodes=100, curve_points=3, curve_episodes=40),
+    # The comparison behind the README's figures.
+    "full": CompareConfig(methods=METHODS, seeds=(0, 1, 2)),
+    # Seconds: every stage runs, nothing learns (CI).
+    "smoke": CompareConfig(methods=DEMO_METHODS, seeds=(0,), demo_episodes=8, sft_minutes=0.1,
+                           sft_overrides={"max_steps": {"tokenizer": 3, "teacher": 2, "align": 2, "main": 3},
+                                          "batch_size": 4, "tokenizer_batch_size": 2},
+                           rl_timesteps=64, n_envs=8, eval_episodes=6, curve_points=1, curve_episodes=4,
+                           grpo_kwargs=dict(n_steps=4, batch_size=16, n_epochs=1),
+                           ppo_kwargs=dict(n_steps=4, batch_size=16, n_epochs=1)),
+}
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", default="demo_out", help="output folder (default: %(default)s)")
-    parser.add_argument("--episodes", type=int, default=40, help="test episodes per suite (default: %(default)s)")
-    parser.add_argument("--n-envs", type=int, default=16, help="episodes simulated side by side")
+    mode = parser.add_mutually_exclusive_group()
+    mode.add_argument("--full", action="store_const", const="full", dest="mode",
+                      help="the full comparison behind the README's figures (hours)")
+    mode.add_argument("--smoke", action="store_const", const="smoke", dest="mode",
+                      help="seconds: every stage runs on tiny budgets (CI)")
+    parser.set_defaults(mode="default")
 
 
 def run(args: argparse.Namespace) -> int:
-    os.makedirs(args.out, exist_ok=True)
     start = time.perf_counter()
-    summaries = {suite: [] for suite in SUITES}
-    for suite in SUITES:
-        for policy in (ev.OraclePolicy(), ev.HoverPolicy(), ev.RandomPolicy(seed=0)):
-            result = ev.evaluate(policy, suite, "test", episodes=args.episodes, n_envs=args.n_envs)
-            summaries[suite].append(result.summary())
-    report = ["# sb3-worldvln demo: the simulator with its baselines", ""]
-    for suite in SUITES:
-        report += [f"## {suite} test split, SR % per class", "", ev.format_table(summaries[suite]), ""]
-    report += ["## Overall", "", ev.format_overview([s for suite in SUITES for s in summaries[suite]]), ""]
-    text = "\n".join(report)
-    print("\n" + text)
-    atomic_write_text(os.path.join(args.out, "report.md"), text)
-    atomic_write_text(os.path.join(args.out, "results.json"), json.dumps(summaries, indent=2))
+    report = Comparison(MODES[args.mode], args.out).run()
+    grpo = os.path.join(args.out, "runs", "sft_grpo", "seed0", "model.zip")
+    shutil.copyfile(grpo, os.path.join(args.out, "model.zip"))
     _write_pictures(args.out)
-    print(f"\nwrote {args.out}/report.md, results.json, frames.png, trajectories.png "
+    print("\n" + format_report(report))
+    print(f"\nwrote {args.out}/model.zip, report.md, results.json, curves.png, frames.png, trajectories.png "
           f"in {time.perf_counter() - start:.0f} s")
     return 0
 

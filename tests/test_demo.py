@@ -1,18 +1,31 @@
-"""The demo's fast mode writes its report, results and pictures."""
+"""The main job's smoke mode runs every stage and leaves what the README promises."""
 
 import json
 
 import cv2
 
+from sb3_worldvln import GRPO
 from sb3_worldvln.cli import main
 
 
 def test_demo_smoke(tmp_path):
-    assert main(["demo", "--out", str(tmp_path), "--episodes", "3", "--n-envs", "3"]) == 0
+    assert main(["demo", "--out", str(tmp_path), "--smoke"]) == 0
     results = json.loads((tmp_path / "results.json").read_text())
-    oracle, hover, random = results["uavflow"]
-    assert oracle["sr"] == 100.0 and hover["sr"] == 0.0 and random["policy"] == "random"
-    assert "| oracle | fixed |" in (tmp_path / "report.md").read_text()
-    for name in ("frames.png", "trajectories.png"):
+    methods = [r["method"] for r in results["results"]]
+    assert methods == ["sft", "sft_grpo", "ppo_mlp"]
+    # Equal budgets: GRPO and PPO both spent at least the demonstrations plus the RL segments.
+    budget = results["budget_segments"]
+    assert all(r["env_segments"] >= budget for r in results["results"] if r["method"] != "sft")
+    baselines = {b["policy"]: b["sr"] for b in results["baselines"]}
+    assert baselines["oracle"] == 100.0 and baselines["hover"] == 0.0
+    report = (tmp_path / "report.md").read_text()
+    assert "| WorldVLN SFT + GRPO |" in report and "| oracle (baseline) | 100.0 |" in report
+    model = GRPO.load(tmp_path / "model.zip")
+    assert model.policy.config.height == 32
+    for name in ("frames.png", "trajectories.png", "curves.png"):
         img = cv2.imread(str(tmp_path / name))
         assert img is not None and img.std() > 10
+    # A second run resumes: every finished part is reused, the results are the same.
+    assert main(["demo", "--out", str(tmp_path), "--smoke"]) == 0
+    again = json.loads((tmp_path / "results.json").read_text())
+    assert [r["sr"] for r in again["results"]] == [r["sr"] for r in results["results"]]
