@@ -7,8 +7,8 @@ evaluates on the validation split. Results are appended to the JSON file after e
         --runs tiny:5 tiny:5:gt tiny:5:teacher small:10
 
 A run is ``preset:minutes[:variant]``; variants: ``default`` (:class:`SFTConfig` defaults),
-``noteacher`` (the same without the teacher and alignment phases), ``gt`` (no teacher, decoder on
-ground-truth latents only: the paper's L_act), ``predicted`` (decoder on the world model's predicted
+``noteacher`` (the same without the teacher and alignment phases), ``gt`` (decoder on ground-truth
+latents only: the paper's L_act), ``predicted`` (decoder on the world model's predicted
 latents, L_act also training the world model), ``both`` (the two action losses averaged), ``nograd``
 (no teacher, predicted latents without L_act gradient into the world model), ``teacher`` (= default),
 ``lr2e-3``, ``noworldstate`` (the decoder reads only latents, not the world model's state), ``direct``
@@ -26,7 +26,7 @@ import sys
 VARIANTS = {
     "default": {},
     "noteacher": {"teacher": False},
-    "gt": {"decoder_latents": "gt", "teacher": False},
+    "gt": {"decoder_latents": "gt"},
     "both": {"decoder_latents": "both"},
     "predicted": {"decoder_latents": "predicted"},
     "nograd": {"predicted_grad": False, "teacher": False},

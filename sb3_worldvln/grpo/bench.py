@@ -2,8 +2,10 @@
 
 * ``--what throughput``: GRPO and PPO with the same policy, env and rollout size; env segments/s
   while collecting and optimizer steps/s while training, timed separately.
-* ``--what ablation``: GRPO from one starting point (``--init``: any SB3 zip whose ``policy`` fits)
-  for every advantage mode x KL coefficient; SR and NE on fixed val episodes before and after.
+* ``--what ablation``: GRPO from one starting point (``--init``: any SB3 zip whose ``policy`` fits,
+  e.g. a stage-1 model of ``--preset``) for every advantage mode x KL coefficient, with the
+  comparison's other GRPO settings (:class:`~sb3_worldvln.compare.CompareConfig`); SR and NE on fixed
+  val episodes before and after.
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--suite", default="uavflow", choices=("uavflow", "indoor"))
     parser.add_argument("--policy", default="MultiInputPolicy", help="policy alias or dotted class path")
     parser.add_argument("--init", default=None, help="SB3 zip whose policy parameters GRPO starts from")
+    parser.add_argument("--preset", default=None, help="WorldVLNPolicy preset (policy_kwargs) of --init")
     parser.add_argument("--n-envs", type=int, default=16)
     parser.add_argument("--n-steps", type=int, default=20, help="segments per sub-env per rollout")
     parser.add_argument("--timesteps", type=int, default=2048)
@@ -96,13 +99,18 @@ def _ablation(args: argparse.Namespace) -> list[dict]:
                           progress=False, height=args.height, width=args.width).summary()
         return {"sr": result["sr"], "ne": result["ne"]}
 
+    from sb3_worldvln.compare import CompareConfig
+
+    settings = {**CompareConfig().grpo_kwargs, "n_steps": args.n_steps}
+    settings.pop("kl_coef")
+    policy_kwargs = {"preset": args.preset} if args.preset else None
     records = []
     before = None
     for mode in args.modes.split(","):
         for kl in (float(k) for k in args.kl.split(",")):
             th.manual_seed(args.seed)
-            model = GRPO(_policy(args.policy), _env(args), n_steps=args.n_steps, advantage_mode=mode, kl_coef=kl,
-                         seed=args.seed)
+            model = GRPO(_policy(args.policy), _env(args), advantage_mode=mode, kl_coef=kl, seed=args.seed,
+                         policy_kwargs=policy_kwargs, **settings)
             if args.init:
                 model.set_parameters(args.init, exact_match=False)
             before = before or score(model)
