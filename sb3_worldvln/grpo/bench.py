@@ -1,7 +1,8 @@
 """``sb3-worldvln bench grpo``: GRPO throughput beside PPO, and the advantage-mode / KL ablation.
 
-* ``--what throughput``: GRPO and PPO with the same policy, env and rollout size; env segments/s
-  while collecting and optimizer steps/s while training, timed separately.
+* ``--what throughput``: GRPO and PPO with ``--policy``, and PPO with ``MultiInputPolicy``, on the same
+  env with the same rollout size; env segments/s while collecting and optimizer steps/s while
+  training, timed separately.
 * ``--what ablation``: GRPO from one starting point (``--init``: any SB3 zip whose ``policy`` fits,
   e.g. a stage-1 model of ``--preset``) for every advantage mode x KL coefficient, with the
   comparison's other GRPO settings (:class:`~sb3_worldvln.compare.CompareConfig`); SR and NE on fixed
@@ -64,10 +65,17 @@ def _policy(name: str) -> Any:
 def _throughput(args: argparse.Namespace) -> list[dict]:
     """Best of 3 rollouts (env segments/s, masked GRPO steps included) and of 3 updates (optimizer
     steps/s) each: the machine is shared, slow outliers are interference."""
+    from sb3_worldvln.mlp_baseline import MLP_POLICY_KWARGS
+
+    policy_kwargs = MLP_POLICY_KWARGS if args.policy == "MultiInputPolicy" else (
+        {"preset": args.preset} if args.preset else None)
+    runs = [("GRPO", GRPO, args.policy, policy_kwargs), ("PPO", PPO, args.policy, policy_kwargs)]
+    if args.policy != "MultiInputPolicy":
+        runs.append(("PPO", PPO, "MultiInputPolicy", MLP_POLICY_KWARGS))
     records = []
-    for name, cls in (("GRPO", GRPO), ("PPO", PPO)):
-        model = cls(_policy(args.policy), _env(args), n_steps=args.n_steps, batch_size=64, n_epochs=4,
-                    seed=args.seed)
+    for name, cls, policy, kwargs in runs:
+        model = cls(_policy(policy), _env(args), n_steps=args.n_steps, batch_size=64, n_epochs=4,
+                    seed=args.seed, policy_kwargs=kwargs)
         counter = _StepCounter()
         model.policy.optimizer.register_step_post_hook(counter)
         _, callback = model._setup_learn(10**9, None)
@@ -83,7 +91,7 @@ def _throughput(args: argparse.Namespace) -> list[dict]:
             return counter.steps - before
 
         records.append({
-            "algo": name, "policy": args.policy, "n_envs": args.n_envs, "n_steps": args.n_steps,
+            "algo": name, "policy": policy, "n_envs": args.n_envs, "n_steps": args.n_steps,
             "segments_per_s": best_rate(collect, min_time_s=0.0),
             "optimizer_steps_per_s": best_rate(update, min_time_s=0.0),
         })
