@@ -285,13 +285,15 @@ class Comparison:
 
 # --------------------------------------------------------------------------------------- report
 def summarise(results: list[dict]) -> dict:
-    """Per method: mean and standard deviation over seeds of SR, NE, nDTW and wall time, per-class SR."""
+    """Per method: mean and standard deviation over seeds of SR, NE, nDTW and wall time, per-class SR,
+    and SR per seed (what :func:`claims` pairs)."""
     by_method: dict[str, list[dict]] = {}
     for r in results:
         by_method.setdefault(r["method"], []).append(r)
     summary = {}
     for method, runs in by_method.items():
-        entry: dict[str, Any] = {"seeds": len(runs), "env_segments": runs[0]["env_segments"]}
+        entry: dict[str, Any] = {"seeds": len(runs), "env_segments": runs[0]["env_segments"],
+                                 "sr_by_seed": {int(r["seed"]): float(r["sr"]) for r in runs}}
         for key in ("sr", "ne", "ndtw", "wall_s"):
             values = np.array([r[key] for r in runs], float)
             entry[key] = float(values.mean())
@@ -337,23 +339,35 @@ def format_report(report: dict) -> str:
 
 
 def claims(summary: dict) -> list[str]:
-    """The paper's three claims, judged on this run: confirmed when the gap exceeds the summed seed
-    spreads, not confirmed when the opposite gap does, mixed otherwise; one seed has no spread, so
-    it only gives the direction."""
+    """The paper's three claims, judged on this run from the SR gaps paired by seed.
+
+    The methods of one seed share its demonstrations and, for GRPO against SFT, the stage-1 model
+    itself, while stage 1 alone varies by tens of points between seeds: unpaired spreads would hide
+    any gain. A claim is confirmed when the gap has the claimed sign in every seed and its mean exceeds
+    its standard deviation over seeds, not confirmed when the same holds the other way, mixed
+    otherwise; with fewer than two common seeds it is not judged.
+    """
     checks = [("WAM beats direct mapping (SFT + GRPO)", "sft_grpo", "direct_grpo"),
               ("WAM beats direct mapping (SFT)", "sft", "direct_sft"),
               ("autoregressive beats full-sequence (SFT + GRPO)", "sft_grpo", "fullseq_grpo"),
               ("GRPO adds over SFT", "sft_grpo", "sft")]
-    lines = ["Paper claims on this benchmark:", ""]
+    lines = ["Paper claims on this benchmark (SR gap paired by seed):", ""]
     for text, a, b in checks:
-        if a in summary and b in summary:
-            gap = summary[a]["sr"] - summary[b]["sr"]
-            noise = summary[a]["sr_std"] + summary[b]["sr_std"]
-            verdict = "confirmed" if gap > noise else "not confirmed" if -gap > noise else "mixed"
-            if min(summary[a].get("seeds", 2), summary[b].get("seeds", 2)) < 2:
-                verdict = f"one seed, {'higher' if gap > 0 else 'not higher'}: not judged"
-            lines.append(f"* {text}: **{verdict}** ({summary[a]['sr']:.1f} vs {summary[b]['sr']:.1f} SR, "
-                         f"spread {noise:.1f})")
+        if a not in summary or b not in summary:
+            continue
+        by_seed_a, by_seed_b = summary[a]["sr_by_seed"], summary[b]["sr_by_seed"]
+        gaps = np.array([by_seed_a[s] - by_seed_b[s] for s in sorted(set(by_seed_a) & set(by_seed_b))])
+        if len(gaps) < 2:
+            verdict = f"{len(gaps)} common seed{'s' * (len(gaps) != 1)}: not judged"
+        elif (gaps > 0).all() and gaps.mean() > gaps.std():
+            verdict = "confirmed"
+        elif (gaps < 0).all() and -gaps.mean() > gaps.std():
+            verdict = "not confirmed"
+        else:
+            verdict = "mixed"
+        detail = (f"gap {gaps.mean():+.1f} +- {gaps.std():.1f} over {len(gaps)} seeds, positive in {(gaps > 0).sum()}"
+                  if len(gaps) else "no common seed")
+        lines.append(f"* {text}: **{verdict}** ({summary[a]['sr']:.1f} vs {summary[b]['sr']:.1f} SR; {detail})")
     return lines
 
 

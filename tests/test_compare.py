@@ -15,20 +15,25 @@ def test_summary_is_mean_and_std_over_seeds():
     summary = summarise([_result("sft", 0, 10.0), _result("sft", 1, 30.0), _result("ppo_mlp", 0, 5.0)])
     assert summary["sft"]["sr"] == 20.0 and summary["sft"]["sr_std"] == 10.0  # population std of 10, 30
     assert summary["sft"]["seeds"] == 2 and summary["sft"]["wall_s"] == 15.0
-    assert summary["sft"]["classes"] == {"shift": 20.0}
+    assert summary["sft"]["classes"] == {"shift": 20.0} and summary["sft"]["sr_by_seed"] == {0: 10.0, 1: 30.0}
     assert summary["ppo_mlp"]["sr_std"] == 0.0
 
 
-def test_claims_need_a_gap_larger_than_the_spread():
-    def summary(a, a_std, b, b_std):
-        return {"sft_grpo": {"sr": a, "sr_std": a_std}, "sft": {"sr": b, "sr_std": b_std}}
+def test_claims_pair_the_gaps_by_seed():
+    def summary(a, b):
+        return {"sft_grpo": {"sr": sum(a) / len(a), "sr_by_seed": dict(enumerate(a))},
+                "sft": {"sr": sum(b) / len(b), "sr_by_seed": dict(enumerate(b))}}
 
-    assert "**confirmed**" in claims(summary(30, 2, 20, 3))[-1]
-    assert "**mixed**" in claims(summary(30, 6, 25, 3))[-1]  # gap 5 < spread 9
-    assert "**not confirmed**" in claims(summary(10, 1, 20, 1))[-1]
-    assert len(claims({"sft": {"sr": 1, "sr_std": 0}})) == 2  # only the header: no pair to judge
-    one_seed = {"sft_grpo": {"sr": 30, "sr_std": 0, "seeds": 1}, "sft": {"sr": 20, "sr_std": 0, "seeds": 1}}
-    assert "one seed, higher: not judged" in claims(one_seed)[-1]
+    # Seed spreads of 15 points, but GRPO is 3-5 points above its own start in every seed.
+    assert "**confirmed**" in claims(summary([23, 38, 53], [20, 34, 48]))[-1]
+    assert "gap +4.0 +- 0.8 over 3 seeds, positive in 3" in claims(summary([23, 38, 53], [20, 34, 48]))[-1]
+    assert "**mixed**" in claims(summary([20, 40, 50], [20.5, 30, 40]))[-1]  # one seed lower
+    assert "**mixed**" in claims(summary([20.5, 30.5, 52], [20, 30, 40]))[-1]  # one big gap: mean 4.3 < std 5.4
+    assert "**not confirmed**" in claims(summary([10, 12, 14], [20, 21, 25]))[-1]
+    assert len(claims({"sft": {"sr": 1, "sr_by_seed": {0: 1}}})) == 2  # only the header: no pair to judge
+    assert "1 common seed: not judged" in claims(summary([30], [20]))[-1]
+    apart = {"sft_grpo": {"sr": 30, "sr_by_seed": {0: 30}}, "sft": {"sr": 20, "sr_by_seed": {1: 20}}}
+    assert "0 common seeds: not judged" in claims(apart)[-1]
 
 
 def test_report_lists_methods_baselines_and_budget():
