@@ -35,7 +35,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="L_act on predicted latents does not train the world model")
     parser.add_argument("--no-teacher", action="store_true",
                         help="skip the teacher + alignment phases (paper appendix; on by default)")
-    parser.add_argument("--eval-every", type=float, default=0.0, help="validation SR every N minutes (0: never)")
+    parser.add_argument("--eval-every", type=float, default=0.0,
+                        help="validation SR every N minutes of the main phase (no policy exists before it; 0: never)")
     parser.add_argument("--eval-episodes", type=int, default=40, help="episodes per periodic validation")
     parser.add_argument("--final-eval", type=int, default=100, help="validation episodes at the end (0: none)")
     parser.add_argument("--checkpoint-minutes", type=float, default=5.0)
