@@ -366,7 +366,7 @@ def claims(summary: dict) -> list[str]:
         else:
             verdict = "mixed"
         detail = (f"gap {gaps.mean():+.1f} +- {gaps.std():.1f} over {len(gaps)} seeds, positive in {(gaps > 0).sum()}"
-                  if len(gaps) else "no common seed")
+                  if len(gaps) > 1 else f"gap {gaps[0]:+.1f}" if len(gaps) else "no common seed")
         lines.append(f"* {text}: **{verdict}** ({summary[a]['sr']:.1f} vs {summary[b]['sr']:.1f} SR; {detail})")
     return lines
 

@@ -31,7 +31,7 @@ def test_claims_pair_the_gaps_by_seed():
     assert "**mixed**" in claims(summary([20.5, 30.5, 52], [20, 30, 40]))[-1]  # one big gap: mean 4.3 < std 5.4
     assert "**not confirmed**" in claims(summary([10, 12, 14], [20, 21, 25]))[-1]
     assert len(claims({"sft": {"sr": 1, "sr_by_seed": {0: 1}}})) == 2  # only the header: no pair to judge
-    assert "1 common seed: not judged" in claims(summary([30], [20]))[-1]
+    assert "1 common seed: not judged** (30.0 vs 20.0 SR; gap +10.0)" in claims(summary([30], [20]))[-1]
     apart = {"sft_grpo": {"sr": 30, "sr_by_seed": {0: 30}}, "sft": {"sr": 20, "sr_by_seed": {1: 20}}}
     assert "0 common seeds: not judged" in claims(apart)[-1]
 
