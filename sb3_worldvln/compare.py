@@ -359,14 +359,16 @@ def claims(summary: dict) -> list[str]:
         gaps = np.array([by_seed_a[s] - by_seed_b[s] for s in sorted(set(by_seed_a) & set(by_seed_b))])
         if len(gaps) < 2:
             verdict = f"{len(gaps)} common seed{'s' * (len(gaps) != 1)}: not judged"
-        elif (gaps > 0).all() and gaps.mean() > gaps.std():
-            verdict = "confirmed"
-        elif (gaps < 0).all() and -gaps.mean() > gaps.std():
-            verdict = "not confirmed"
+            detail = f"gap {gaps[0]:+.1f}" if len(gaps) else "no common seed"
         else:
-            verdict = "mixed"
-        detail = (f"gap {gaps.mean():+.1f} +- {gaps.std():.1f} over {len(gaps)} seeds, positive in {(gaps > 0).sum()}"
-                  if len(gaps) > 1 else f"gap {gaps[0]:+.1f}" if len(gaps) else "no common seed")
+            detail = (f"gap {gaps.mean():+.1f} +- {gaps.std():.1f} over {len(gaps)} seeds, "
+                      f"positive in {(gaps > 0).sum()}")
+            if (gaps > 0).all() and gaps.mean() > gaps.std():
+                verdict = "confirmed"
+            elif (gaps < 0).all() and -gaps.mean() > gaps.std():
+                verdict = "not confirmed"
+            else:
+                verdict = "mixed"
         lines.append(f"* {text}: **{verdict}** ({summary[a]['sr']:.1f} vs {summary[b]['sr']:.1f} SR; {detail})")
     return lines
 
