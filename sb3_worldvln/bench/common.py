@@ -47,7 +47,8 @@ def write_json(path: str | None, records: Sequence[dict]) -> None:
 
 def _fmt(value) -> str:
     if isinstance(value, float):
-        return f"{value:,.1f}"
+        # Small settings such as a KL coefficient of 0.04 would read 0.0 at one decimal.
+        return f"{value:.2g}" if 0 < abs(value) < 0.1 else f"{value:,.1f}"
     if isinstance(value, (list, tuple)):
         return "x".join(str(v) for v in value)
     return str(value)
