@@ -156,7 +156,7 @@ def _open_manifest(out_dir, spec: DemoSpec) -> dict:
     if os.path.exists(path):
         with open(path) as f:
             manifest = json.load(f)
-        if manifest["spec"] != json.loads(json.dumps(asdict(spec))):
+        if not _same_collection(manifest, spec):
             raise ValueError(f"{path} was written for a different collection: {manifest['spec']}; asked for "
                              f"{asdict(spec)} (use another folder or the same arguments)")
         # A shard whose file vanished is collected again.
@@ -165,6 +165,17 @@ def _open_manifest(out_dir, spec: DemoSpec) -> dict:
     manifest = {"format": 1, "spec": asdict(spec), "env_config": asdict(spec.make_env_config()), "shards": []}
     _update_counts(manifest)
     return manifest
+
+
+def _same_collection(manifest: dict, spec: DemoSpec) -> bool:
+    """Whether ``manifest`` was written for ``spec``. Env settings compare as the resolved
+    :class:`EnvConfig`, so ``height=64`` spelled out matches the default left implicit."""
+    asked = json.loads(json.dumps(asdict(spec)))
+    written = dict(manifest["spec"])
+    same_env = manifest["env_config"] == json.loads(json.dumps(asdict(spec.make_env_config())))
+    asked.pop("env_config")
+    written.pop("env_config")
+    return same_env and asked == written
 
 
 def _update_counts(manifest: dict) -> None:
