@@ -40,6 +40,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--eval-episodes", type=int, default=40, help="episodes per periodic validation")
     parser.add_argument("--final-eval", type=int, default=100, help="validation episodes at the end (0: none)")
     parser.add_argument("--checkpoint-minutes", type=float, default=5.0)
+    parser.add_argument("--snapshot-minutes", type=float, nargs="+", default=(), metavar="M",
+                        help="also save OUT/model_{M}min.zip after M minutes of training (a learning curve "
+                             "from one run; pair a long run with small --*-share values)")
+    for phase in ("tokenizer", "teacher", "align"):
+        parser.add_argument(f"--{phase}-share", type=float, default=getattr(SFTConfig, f"{phase}_share"),
+                            help=f"share of --minutes for the {phase} phase (default: %(default)s)")
     parser.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt")
     parser.add_argument("--seed", type=int, default=0)
 
@@ -56,7 +62,9 @@ def run(args: argparse.Namespace) -> int:
         preset=args.preset, minutes=args.minutes, batch_size=args.batch_size, lr=args.lr,
         decoder_latents=args.decoder_latents, predicted_grad=not args.no_predicted_grad, teacher=not args.no_teacher,
         eval_every_minutes=args.eval_every, eval_episodes=args.eval_episodes, final_eval_episodes=args.final_eval,
-        checkpoint_minutes=args.checkpoint_minutes, seed=args.seed,
+        checkpoint_minutes=args.checkpoint_minutes, snapshot_minutes=tuple(args.snapshot_minutes),
+        tokenizer_share=args.tokenizer_share, teacher_share=args.teacher_share, align_share=args.align_share,
+        seed=args.seed,
     )
     trainer = Trainer(DemoData(demos), args.out, config)
     trainer.run(resume=args.resume)

@@ -11,7 +11,7 @@ from sb3_worldvln.envs.config import EnvConfig
 from sb3_worldvln.envs.core import SimulatorCore
 from sb3_worldvln.envs.vec_env import AerialVLNVecEnv
 from sb3_worldvln.sft import DemoData, SFTConfig, Trainer, collect_demonstrations, observation_frames
-from sb3_worldvln.sft.train import CHECKPOINT, MODEL_ZIP
+from sb3_worldvln.sft.train import CHECKPOINT, MODEL_ZIP, snapshot_path
 
 ENV = dict(height=32, width=32)
 
@@ -75,6 +75,11 @@ def test_resume_skips_finished_shards_and_rejects_other_arguments(demos, tmp_pat
     assert {f: os.stat(demos / f).st_mtime_ns for f in os.listdir(demos)} == mtimes
     with pytest.raises(ValueError, match="different collection"):
         collect_demonstrations("uavflow", demos, 13, n_envs=4, shard_episodes=5, progress=False, **ENV)
+    with pytest.raises(ValueError, match="different collection"):
+        collect_demonstrations("uavflow", demos, 12, n_envs=4, shard_episodes=5, progress=False, height=48, width=32)
+    # A default spelled out is the same collection as the default left implicit.
+    collect_demonstrations("uavflow", demos, 12, n_envs=4, shard_episodes=5, progress=False, segment_len=8, **ENV)
+    assert {f: os.stat(demos / f).st_mtime_ns for f in os.listdir(demos)} == mtimes
     # An interrupted collection: a copy holding only the first shard completes the other two, identically.
     copy = tmp_path / "partial"
     copy.mkdir()
@@ -202,6 +207,27 @@ def test_resume_mid_run_restarts_where_it_stopped(demos, tmp_path):
     assert os.path.exists(tmp_path / CHECKPOINT)
 
 
+def test_snapshots_save_the_policy_at_their_training_minutes(demos, tmp_path):
+    # Marks far below one step's time: the first falls before the main phase (saved at its first
+    # step), and every mark is saved once, in order, even when one step crosses several.
+    marks = (1e-4, 2e-4, 1e3)
+    trainer = Trainer(DemoData(demos), tmp_path, _config(snapshot_minutes=marks), progress=False)
+    model = trainer.run()
+    snapshots = trainer.report["snapshots"]
+    assert [s["minutes"] for s in snapshots] == [1e-4, 2e-4]  # 1000 minutes never reached
+    assert [s["main_steps"] for s in snapshots] == [1, 1]
+    assert not os.path.exists(snapshot_path(tmp_path, 1e3))
+    env = AerialVLNVecEnv(2, **ENV)
+    obs = env.reset()
+    after_one = PPO.load(snapshot_path(tmp_path, 1e-4), env=env, device="cpu").predict(obs, deterministic=True)[0]
+    final = model.predict(obs, deterministic=True)[0]
+    assert not np.allclose(after_one, final)  # taken after main step 1 of 3, not at the end
+    # A resumed run does not take the same snapshots again.
+    stamp = os.stat(snapshot_path(tmp_path, 1e-4)).st_mtime_ns
+    Trainer(DemoData(demos), tmp_path, _config(snapshot_minutes=marks), progress=False).run(resume=True)
+    assert os.stat(snapshot_path(tmp_path, 1e-4)).st_mtime_ns == stamp
+
+
 def test_saved_zip_loads_in_ppo_and_starts_grpo_and_predicts_the_same(demos, tmp_path):
     trainer = Trainer(DemoData(demos), tmp_path, _config(final_eval_episodes=2), progress=False)
     model = trainer.run()
@@ -241,6 +267,8 @@ def test_sft_command_collects_trains_and_reports_val_sr(tmp_path, capsys):
         (dict(tokenizer_share=0.6, teacher=True, teacher_share=0.3, align_share=0.2), "phase shares sum to 1.10"),
         (dict(max_steps={"warmup": 3}), "unknown phases \\['warmup'\\]"),
         (dict(tokenizer_lr=0.0), "tokenizer_lr=0.0 must be > 0"),
+        (dict(snapshot_minutes=(30, 10)), "snapshot_minutes=\\(30.0, 10.0\\) must be positive and strictly"),
+        (dict(snapshot_minutes=(0,)), "snapshot_minutes=\\(0.0,\\) must be positive"),
     ],
 )
 def test_config_errors_name_the_bad_value(kwargs, message):

@@ -70,6 +70,9 @@ class SFTConfig:
     :param eval_episodes: validation episodes per evaluation (class-balanced prefix of the split).
     :param final_eval_episodes: episodes of the last evaluation, at the end (0: none).
     :param checkpoint_minutes: checkpoint period, minutes.
+    :param snapshot_minutes: training minutes (all phases, evaluation excluded) at which a copy of the
+        policy is saved as ``model_{m}min.zip`` (e.g. ``(10, 30, 60)`` in a 120-minute run: one run gives
+        a learning curve). A mark the run reaches before its main phase is saved at the first main step.
     :param log_every: steps between tensorboard / progress-bar updates.
     :param seed: torch and batch sampling seed.
     """
@@ -96,6 +99,7 @@ class SFTConfig:
     eval_episodes: int = 40
     final_eval_episodes: int = 0
     checkpoint_minutes: float = 5.0
+    snapshot_minutes: tuple[float, ...] = ()
     log_every: int = 10
     seed: int = 0
 
@@ -122,6 +126,9 @@ class SFTConfig:
         for name in ("weight_decay", "wm_weight", "act_weight", "eval_every_minutes"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"{name}={getattr(self, name)} must be >= 0")
+        marks = self.snapshot_minutes = tuple(float(m) for m in self.snapshot_minutes)
+        if any(not m > 0 for m in marks) or list(marks) != sorted(set(marks)):
+            raise ValueError(f"snapshot_minutes={self.snapshot_minutes} must be positive and strictly increasing")
         for name in ("eval_episodes", "final_eval_episodes"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name}={getattr(self, name)} must be >= 0")
@@ -336,6 +343,12 @@ class Trainer:
             if every and self.state["elapsed"] >= self.state.setdefault("next_eval", every):
                 self.state["next_eval"] += every
                 self.evaluate(self.config.eval_episodes)
+            marks = self.config.snapshot_minutes
+            done = self.state.setdefault("snapshots", [])
+            while len(done) < len(marks) and self.state["train_seconds"] >= marks[len(done)] * 60:
+                self.save_model(snapshot_path(self.out_dir, marks[len(done)]))
+                done.append({"minutes": marks[len(done)], "total_steps": self.state["total_steps"],
+                             "main_steps": self.state["step"]})
 
         self._loop("main", lambda: self.main_step(self._sample()), self.config.batch_size, on_step)
 
@@ -434,13 +447,19 @@ class Trainer:
                   f"{self.state['train_seconds'] / 60:.1f} min, {self.state['total_steps']} steps", flush=True)
         return record
 
+    def save_model(self, path: str) -> None:
+        """Write the SB3 model zip atomically (a crash never leaves a truncated zip)."""
+        self.policy.set_training_mode(False)
+        buffer = io.BytesIO()
+        self.model.save(buffer)
+        atomic_write_bytes(path, buffer.getvalue())
+        self.policy.set_training_mode(self.state["phase"] != "done")
+
     def _final(self) -> None:
         if self.config.final_eval_episodes:
             self.evaluate(self.config.final_eval_episodes)
         self.save_checkpoint()
-        self.policy.set_training_mode(False)
-        buffer_path = os.path.join(self.out_dir, MODEL_ZIP)
-        self.model.save(buffer_path)
+        self.save_model(os.path.join(self.out_dir, MODEL_ZIP))
         main = self.state["phase_stats"].get("main", {})
         report = {
             "config": asdict(self.config),
@@ -452,9 +471,15 @@ class Trainer:
             "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
             "final_losses": self.state.get("loss_ema", {}),
             "history": self.state["history"],
+            "snapshots": self.state.get("snapshots", []),
         }
         atomic_write_text(os.path.join(self.out_dir, "history.json"), json.dumps(report, indent=1))
         self.report = report
+
+
+def snapshot_path(out_dir: str | os.PathLike, minutes: float) -> str:
+    """Where the snapshot taken after ``minutes`` of training lives: ``OUT/model_{minutes:g}min.zip``."""
+    return os.path.join(os.fspath(out_dir), f"model_{minutes:g}min.zip")
 
 
 def supervised_pretrain(
