@@ -256,8 +256,15 @@ PRESETS: dict[str, dict] = {
         wm_width=32, wm_layers=1, wm_heads=2, decoder_width=32, decoder_layers=1, decoder_heads=2,
         value_hidden=32,
     ),
-    # CPU default (dataclass defaults): one decision segment within ~50 ms at batch 1.
-    "small": {},
+    # CPU default, sized so that stage 1 learns within minutes on 2 cores: a 16x spatial tokenizer
+    # keeps a 64x64 frame at 4x4 latent cells (21 tokens per latent frame instead of 85 at 8x), and
+    # width 64 / 2 layers per module. At the dataclass defaults (8x, width 128, 3.2M parameters) the
+    # main phase ran 7.8 samples/s on one thread and 30 minutes ended at 0% SR; this runs ~115.
+    "small": dict(
+        spatial_downsample=16, decoder_patch=1, tokenizer_channels=16, latent_dim=16, codebook_size=256,
+        text_width=64, text_layers=2, text_heads=4, wm_width=64, wm_layers=2, wm_heads=4, decoder_width=64,
+        decoder_layers=2, decoder_heads=4, value_hidden=64,
+    ),
     # GPU.
     "base": dict(
         tokenizer_channels=64, latent_dim=64, codebook_size=4096, text_width=256, text_layers=4,

@@ -3,10 +3,11 @@ import pytest
 from sb3_worldvln.model.config import PRESETS, WorldVLNConfig, config_with, make_config
 
 
-@pytest.mark.parametrize("preset", list(PRESETS))
-def test_presets_build(preset):
+@pytest.mark.parametrize("preset, scales", [("tiny", (1, 2, 4, 8)), ("small", (1, 2, 4)), ("base", (1, 2, 4, 8))])
+def test_presets_build(preset, scales):
+    assert set(PRESETS) == {"tiny", "small", "base"}
     config = make_config(preset)
-    assert config.scales == (1, 2, 4, 8)  # 64x64 frames, spatial x8
+    assert config.scales == scales  # 64x64 frames: spatial x8 -> 8x8 latents, x16 (small) -> 4x4
     assert config.clip_latent_frames == 2  # K = 8 frames, temporal x4
     assert config.num_frames == 9
 
@@ -46,7 +47,7 @@ def test_unknown_preset():
 )
 def test_validation_names_the_field_and_range(overrides, message):
     with pytest.raises(ValueError, match=message):
-        make_config("small", **overrides)
+        make_config("tiny", **overrides)
 
 
 def test_config_with_rederives_scales():
