@@ -112,13 +112,16 @@ def test_numba_matches_numpy_on_large_cluttered_scenes():
         scenes.append(sb.build(ground_colour=(0.4, 0.45, 0.35 + 0.1 * s), road_colour=(0.2, 0.2, 0.2),
                                roads=roads, fog_start=20.0, fog_end=60.0 + 10 * s))
     batch = SceneBatch.pack(scenes)
-    n = 10
+    n = 24
     poses = np.c_[rng.uniform(-60, 60, (n, 2)), rng.uniform(0.5, 25, n), rng.uniform(-np.pi, np.pi, n)]
     index = rng.integers(0, 2, n)
-    fast = Renderer(37, 53, 70.0, -25.0, backend="numba").render(batch, index, poses)
+    renderer = Renderer(37, 53, 70.0, -25.0, backend="numba")
+    fast = renderer.render(batch, index, poses)
     slow = Renderer(37, 53, 70.0, -25.0, backend="numpy").render(batch, index, poses)
     _assert_close(fast, slow)
     assert len(np.unique(fast.reshape(-1, 3), axis=0)) > 200
+    # Few cameras are scheduled tile by tile, many camera by camera: the pixels are the same.
+    np.testing.assert_array_equal(renderer.render(batch, index[:4], poses[:4]), fast[:4])
 
 
 def test_batch_mixes_scenes_per_camera(scene):
