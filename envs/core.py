@@ -15,7 +15,7 @@ from sb3_worldvln.envs import metrics
 from sb3_worldvln.envs.config import SPLITS, EnvConfig
 from sb3_worldvln.envs.geometry import apply_waypoints_batch, to_local, wrap_angle
 from sb3_worldvln.envs.instructions import InstructionGrammar
-from sb3_worldvln.envs.oracle import BatchOracle, Oracle
+from sb3_worldvln.envs.oracle import BatchOracle, expert_rollouts
 from sb3_worldvln.envs.render import Renderer
 from sb3_worldvln.envs.scene import SceneBatch
 from sb3_worldvln.envs.spaces import ACTION_DIM
@@ -98,22 +98,25 @@ class SimulatorCore:
             episode = make_episode(self.config.suite, split, int(episode_id))
             grammar = self._grammar(opts.get("instructions", self.default_instructions))
             text = self._instruction_text(grammar, episode)
-            expert = Oracle(episode.reference, self.config.segment_len, self.config.step_m,
-                            np.deg2rad(self.config.step_yaw_deg))
             self.oracle.set_reference(i, episode.reference)
             scene = get_scene(self.config.suite, episode.scene_seed)
             top = scene.ceiling - 0.1 if scene.ceiling is not None else 100.0
             self._volume[i] = (*scene.bounds, 0.1, top)
             self.slots[i] = _Slot(
                 episode=episode,
-                expert_path=expert.rollout(episode.start, self.config.max_segments),
+                expert_path=np.zeros((0, 4)),  # filled below, for all slots in one batch
                 pose=episode.start.copy(),
                 trajectory=[episode.start.copy()],
                 instruction=tokenize(text, self.config.instruction_len, self.config.vocab_size),
                 text=text,
             )
-            self._update_errors(self.slots[i])
             self._scene_seeds[i] = episode.scene_seed
+        self._update_errors(indices)
+        paths = expert_rollouts([self.slots[i].episode.reference for i in indices],
+                                np.stack([self.slots[i].episode.start for i in indices]), self.config.segment_len,
+                                self.oracle.limits, self.config.max_segments)
+        for i, path in zip(indices, paths):
+            self.slots[i].expert_path = path
         self._scene_batch = None
         first = self._render(indices, np.stack([self.slots[i].pose for i in indices])[:, None])
         self.frames[indices] = first[:, :1]  # first frame plus padding copies of it
@@ -172,24 +175,21 @@ class SimulatorCore:
         self._push_frames(new_frames)
 
         rewards = np.zeros(self.num_slots, np.float32)
-        terminated = np.zeros(self.num_slots, bool)
-        truncated = np.zeros(self.num_slots, bool)
         infos = []
-        stop_t = cfg.stop_translation_m
-        stop_r = np.deg2rad(cfg.stop_yaw_deg)
+        executed = np.diff(np.concatenate([starts[:, None], poses], axis=1), axis=1)  # (N, K, 4)
+        terminated = (np.all(np.linalg.norm(executed[..., :3], axis=2) < cfg.stop_translation_m, axis=1)
+                      & np.all(np.abs(executed[..., 3]) < np.deg2rad(cfg.stop_yaw_deg), axis=1))
+        previous = [(slot.position_error, slot.yaw_error) for slot in self.slots]
         for i, slot in enumerate(self.slots):
-            executed = np.diff(np.concatenate([slot.pose[None], poses[i]]), axis=0)
-            stopped = bool(np.all(np.linalg.norm(executed[:, :3], axis=1) < stop_t)
-                           and np.all(np.abs(executed[:, 3]) < stop_r))
-            prev_pos, prev_yaw = slot.position_error, slot.yaw_error
             slot.pose = poses[i, -1].copy()
             slot.trajectory.extend(poses[i])
             slot.segment += 1
-            self._update_errors(slot)
+        self._update_errors(range(self.num_slots))
+        truncated = ~terminated & (np.array([slot.segment for slot in self.slots]) >= cfg.max_segments)
+        for i, slot in enumerate(self.slots):
+            prev_pos, prev_yaw = previous[i]
             reward = (cfg.progress_weight * (prev_pos - slot.position_error)
                       + cfg.yaw_progress_weight * (prev_yaw - slot.yaw_error) - cfg.time_cost)
-            terminated[i] = stopped
-            truncated[i] = not stopped and slot.segment >= cfg.max_segments
             info = self._info(i, bool(terminated[i] or truncated[i]), experts[i])
             if terminated[i] or truncated[i]:
                 reward += cfg.success_bonus * float(info["success"])
@@ -199,8 +199,10 @@ class SimulatorCore:
 
     def _push_frames(self, new_frames: np.ndarray) -> None:
         """Slide (N, K, H, W, 3) new frames into the history after the fixed first frame."""
-        recent = np.concatenate([self.frames[:, 1:], new_frames], axis=1)
-        self.frames[:, 1:] = recent[:, -self.config.context_frames:]
+        context, k = self.config.context_frames, new_frames.shape[1]
+        if k < context:
+            self.frames[:, 1 : 1 + context - k] = self.frames[:, 1 + k :]
+        self.frames[:, 1 + max(context - k, 0) :] = new_frames[:, max(k - context, 0) :]
 
     def _render(self, indices, poses: np.ndarray) -> np.ndarray:
         """Render (n, k, 4) poses of slots ``indices`` -> (n, k, H, W, 3) uint8 in one call."""
@@ -218,10 +220,16 @@ class SimulatorCore:
 
     # ------------------------------------------------------------------------------ observations
 
-    def _update_errors(self, slot: _Slot) -> None:
-        goal = slot.episode.goal
-        slot.position_error = float(np.linalg.norm(slot.pose[:3] - goal[:3]))
-        slot.yaw_error = float(abs(wrap_angle(slot.pose[3] - goal[3])))
+    def _update_errors(self, indices) -> None:
+        """Position (m) and yaw (rad) errors to the goal of slots ``indices``, from their current pose."""
+        indices = list(indices)
+        delta = (np.stack([self.slots[i].episode.goal for i in indices])
+                 - np.stack([self.slots[i].pose for i in indices]))
+        position = np.linalg.norm(delta[:, :3], axis=1)
+        yaw = np.abs(wrap_angle(delta[:, 3]))
+        for j, i in enumerate(indices):
+            self.slots[i].position_error = float(position[j])
+            self.slots[i].yaw_error = float(yaw[j])
 
     def observations(self, indices=None) -> dict[str, np.ndarray]:
         indices = range(self.num_slots) if indices is None else indices

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from sb3_worldvln.envs.geometry import apply_waypoints, apply_waypoints_batch, body_delta
+from sb3_worldvln.envs.geometry import apply_waypoints_batch, body_delta, wrap_angle
 
 # Tolerances of the reachability test, so that float round-off never turns an exact move infeasible.
 _EPS = np.array([1e-6, 1e-6, 1e-6, 1e-7])
@@ -114,25 +114,48 @@ class Oracle:
         return self._batch.segment(np.asarray(pose, dtype=np.float64)[None])[0]
 
     def rollout(self, start: np.ndarray, max_segments: int) -> np.ndarray:
-        """The expert's own trajectory from ``start``: (1 + K * n, 4) poses after every waypoint, up to
-        and including its stop segment. This, not the dense reference, is the ground-truth path the
-        nDTW metrics compare against: both then have one pose per waypoint, as in the benchmarks."""
-        pose = np.asarray(start, dtype=np.float64)
-        poses = [pose[None]]
-        for _ in range(max_segments):
-            actions = self.segment(pose)
-            executed = apply_waypoints(pose, actions.astype(np.float64) * self.limits)
-            pose = executed[-1]
-            poses.append(executed)
-            if not actions.any():
-                break
-        return np.concatenate(poses)
+        """The expert's own trajectory from ``start`` (see :func:`expert_rollouts`)."""
+        return expert_rollouts([self._batch._references[0]], np.asarray(start)[None], self._batch.segment_len,
+                               self.limits, max_segments)[0]
+
+
+def expert_rollouts(references: list[np.ndarray], starts: np.ndarray, segment_len: int, limits: np.ndarray,
+                    max_segments: int) -> list[np.ndarray]:
+    """The expert's own trajectories for n episodes at once, each exactly what one episode's expert
+    would fly alone.
+
+    :param references: n dense (M_i, 4) world-frame reference paths.
+    :param starts: (n, 4) start poses.
+    :param limits: (4,) metres, metres, metres, radians per unit of normalised action.
+    :return: per episode (1 + K * s, 4) poses after every waypoint, up to and including its stop segment
+        (s <= ``max_segments``). This, not the dense reference, is the ground-truth path the nDTW metrics
+        compare against: both then have one pose per waypoint, as in the benchmarks.
+    """
+    n = len(references)
+    oracle = BatchOracle(n, segment_len, float(limits[0]), float(limits[3]))
+    for i, reference in enumerate(references):
+        oracle.set_reference(i, reference)
+    current = np.array(starts, dtype=np.float64)
+    paths = [[pose[None].copy()] for pose in current]  # copies: ``current`` moves on in place
+    active = np.arange(n)
+    for _ in range(max_segments):
+        actions = oracle.segment(current[active], active)
+        executed = apply_waypoints_batch(current[active], actions.astype(np.float64) * oracle.limits)
+        current[active] = executed[:, -1]
+        for row, i in enumerate(active):
+            paths[i].append(executed[row])
+        active = active[actions.reshape(len(active), -1).any(axis=1)]  # a zero segment is the stop
+        if not len(active):
+            break
+    return [np.concatenate(p) for p in paths]
 
 
 def _nearest(refs: np.ndarray, lengths: np.ndarray, poses: np.ndarray, start: np.ndarray) -> np.ndarray:
     """Per slot, the index in ``[start, length)`` of the reference pose nearest to ``poses`` (n, 4)."""
-    d = body_delta(poses[:, None], refs)
-    cost = np.linalg.norm(d[..., :3], axis=2) + _YAW_WEIGHT_M_PER_RAD * np.abs(d[..., 3])
+    # The distance is frame-free, so the world-frame difference serves (no rotation into the body frame).
+    d = refs - poses[:, None]
+    xyz = d[..., :3]
+    cost = np.sqrt(np.einsum("nmk,nmk->nm", xyz, xyz)) + _YAW_WEIGHT_M_PER_RAD * np.abs(wrap_angle(d[..., 3]))
     j = np.arange(refs.shape[1])
     cost[(j[None] < start[:, None]) | (j[None] >= lengths[:, None])] = np.inf
     return np.argmin(cost, axis=1)

@@ -5,7 +5,7 @@ import pytest
 
 from sb3_worldvln.envs import tasks
 from sb3_worldvln.envs.geometry import apply_waypoints, wrap_angle
-from sb3_worldvln.envs.oracle import Oracle
+from sb3_worldvln.envs.oracle import Oracle, expert_rollouts
 
 SCALE = np.array([0.5, 0.5, 0.5, np.deg2rad(15.0)])
 
@@ -74,6 +74,25 @@ def test_oracle_reaches_every_test_goal_and_hover_fails(suite):
             assert start_err >= 0.5 or start_yaw >= 45.0, (i, episode.category)
     expected = tasks.UAVFLOW_CLASSES if suite == "uavflow" else tasks.INDOOR_DIFFICULTIES
     assert seen == set(expected)
+
+
+def test_batched_expert_rollouts_equal_each_episode_flown_alone():
+    episodes = [tasks.make_episode("uavflow", "val", i) for i in range(12)]
+    paths = expert_rollouts([e.reference for e in episodes], np.stack([e.start for e in episodes]), 8, SCALE, 20)
+    lengths = set()
+    for episode, path in zip(episodes, paths):
+        oracle = Oracle(episode.reference, 8, 0.5, np.deg2rad(15.0))
+        pose, alone = episode.start.copy(), [episode.start[None]]
+        for _ in range(20):
+            actions = oracle.segment(pose)
+            executed = apply_waypoints(pose, actions.astype(np.float64) * SCALE)
+            pose = executed[-1]
+            alone.append(executed)
+            if not actions.any():
+                break
+        np.testing.assert_array_equal(path, np.concatenate(alone))
+        lengths.add(len(path))
+    assert len(lengths) > 1  # episodes stop at different segments while the others fly on
 
 
 def test_oracle_recovers_from_off_path_poses():
