@@ -1,5 +1,7 @@
 import json
 import os
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -226,6 +228,20 @@ def test_snapshots_save_the_policy_at_their_training_minutes(demos, tmp_path):
     stamp = os.stat(snapshot_path(tmp_path, 1e-4)).st_mtime_ns
     Trainer(DemoData(demos), tmp_path, _config(snapshot_minutes=marks), progress=False).run(resume=True)
     assert os.stat(snapshot_path(tmp_path, 1e-4)).st_mtime_ns == stamp
+
+
+def test_snapshot_curve_benchmark_evaluates_every_snapshot(demos, tmp_path):
+    Trainer(DemoData(demos), tmp_path, _config(snapshot_minutes=(1e-4,)), progress=False).run()
+    script = os.path.join(os.path.dirname(__file__), os.pardir, "benchmarks", "sft_snapshot_curve.py")
+    out = tmp_path / "curve.json"
+    subprocess.run([sys.executable, script, "--run", str(tmp_path), "--episodes", "3", "--n-envs", "3",
+                    "--json", str(out), "--markdown", str(tmp_path / "curve.md")], check=True, capture_output=True)
+    records = json.loads(out.read_text())
+    assert [(r["minutes"], r["instructions"]) for r in records][0] == (1e-4, "fixed")
+    assert [r["model"] for r in records] == ["model_0.0001min.zip"] * 2 + [MODEL_ZIP] * 2
+    assert [r["main_steps"] for r in records] == [1, 1, 3, 3]
+    assert all(r["episodes"] == 3 and 0 <= r["sr"] <= 100 for r in records)
+    assert "| 0.0001 min | fixed |" in (tmp_path / "curve.md").read_text()
 
 
 def test_saved_zip_loads_in_ppo_and_starts_grpo_and_predicts_the_same(demos, tmp_path):
