@@ -105,8 +105,10 @@ class Oracle:
     """
 
     def __init__(self, reference: np.ndarray, segment_len: int, step_m: float, step_yaw: float) -> None:
+        self.reference = np.asarray(reference, dtype=np.float64)
+        self.segment_len = segment_len
         self._batch = BatchOracle(1, segment_len, step_m, step_yaw)
-        self._batch.set_reference(0, reference)
+        self._batch.set_reference(0, self.reference)
         self.limits = self._batch.limits
 
     def segment(self, pose: np.ndarray) -> np.ndarray:
@@ -115,8 +117,8 @@ class Oracle:
 
     def rollout(self, start: np.ndarray, max_segments: int) -> np.ndarray:
         """The expert's own trajectory from ``start`` (see :func:`expert_rollouts`)."""
-        return expert_rollouts([self._batch._references[0]], np.asarray(start)[None], self._batch.segment_len,
-                               self.limits, max_segments)[0]
+        return expert_rollouts([self.reference], np.asarray(start)[None], self.segment_len, self.limits,
+                               max_segments)[0]
 
 
 def expert_rollouts(references: list[np.ndarray], starts: np.ndarray, segment_len: int, limits: np.ndarray,
