@@ -7,18 +7,16 @@ Train once with snapshots, then evaluate every snapshot (and the final model) on
         --final-eval 0
     python benchmarks/sft_snapshot_curve.py --run runs/curve --json curve.json --markdown curve.md
 
-``--minutes`` picks which snapshots to evaluate (default: every ``model_{M}min.zip`` in the run); the
-final ``model.zip`` follows, at the run's total training minutes. UAVFlow is evaluated with Fixed and Open instructions,
-IndoorUAV with Fixed; the JSON holds one record per snapshot and instruction style.
+``--minutes`` picks which snapshots to evaluate (default: every one the run's ``history.json`` lists);
+the final ``model.zip`` follows, at the run's total training minutes. UAVFlow is evaluated with Fixed
+and Open instructions, IndoorUAV with Fixed; the JSON holds one record per snapshot and instruction style.
 """
 
 from __future__ import annotations
 
 import argparse
-import glob
 import json
 import os
-import re
 
 from sb3_worldvln.eval_cli import load_model, model_env_config
 from sb3_worldvln.evaluation import SB3Policy, evaluate, format_overview, format_table
@@ -27,21 +25,16 @@ from sb3_worldvln.sft.train import MODEL_ZIP, snapshot_path
 
 
 def snapshots(run: str, history: dict, minutes: list[float] | None) -> list[tuple[float, str]]:
-    """(training minutes, model zip) to evaluate, in order: the snapshots (those of ``minutes`` only,
-    if given), then the final model at the run's total training minutes."""
-    found = {}
-    for path in glob.glob(os.path.join(run, "model_*min.zip")):
-        match = re.fullmatch(r"model_([0-9.e+-]+)min\.zip", os.path.basename(path))
-        if match:
-            found[float(match.group(1))] = path
+    """(training minutes, model zip) to evaluate, in order: the run's snapshots (those of ``minutes``
+    only, if given), then the final model at the run's total training minutes."""
+    taken = [s["minutes"] for s in history.get("snapshots", [])]
     if minutes is not None:
-        missing = [m for m in minutes if m not in found]
+        missing = [m for m in minutes if m not in taken]
         if missing:
-            raise ValueError(f"no snapshot {snapshot_path(run, missing[0])} for minutes {missing}; "
-                             f"the run has {sorted(found)}")
-        found = {m: found[m] for m in minutes}
+            raise ValueError(f"the run took no snapshot at minutes {missing}; it has {taken}")
+        taken = minutes
     total = sum(p["seconds"] for p in history["phases"].values()) / 60
-    return [*sorted(found.items()), (total, os.path.join(run, MODEL_ZIP))]
+    return [*((m, snapshot_path(run, m)) for m in sorted(taken)), (total, os.path.join(run, MODEL_ZIP))]
 
 
 def main() -> int:
@@ -64,12 +57,12 @@ def main() -> int:
     records, summaries = [], []
     for minutes, path in snapshots(args.run, history, args.minutes):
         model = load_model(path, "cpu")
+        env_config = model_env_config(model)
+        name = f"{minutes:.3g} min"
         for style in styles:
-            name = f"{minutes:.3g} min"
             print(f"evaluating {name} ({os.path.basename(path)}) on {suite}/test, {style} ...", flush=True)
             result = evaluate(SB3Policy(model, name=name), suite, "test", style, episodes=args.episodes,
-                              n_envs=args.n_envs,
-                              progress=False, **model_env_config(model))
+                              n_envs=args.n_envs, progress=False, **env_config)
             summary = result.summary()
             summaries.append(summary)
             records.append({"minutes": minutes, "model": os.path.basename(path),
