@@ -40,6 +40,10 @@ class WorldVLNConfig:
     :param scales: side lengths of the residual quantisation grids, coarse to fine, the last equal to
         the larger latent side; ``None`` = powers of two up to it (1, 2, 4, 8 for a 64x64 frame).
     :param commitment_weight: beta of the commitment loss.
+    :param dead_code_threshold: while the tokenizer trains, a code whose share of the assignments
+        (moving average) falls below this fraction of the uniform share 1 / ``codebook_size`` is
+        restarted at a residual vector of the current batch (0 disables). Without restarts the
+        codebook collapsed to a handful of codes (see README).
 
     Text encoder:
 
@@ -93,6 +97,7 @@ class WorldVLNConfig:
     codebook: str = "shared"
     scales: tuple[int, ...] | None = None
     commitment_weight: float = 0.25
+    dead_code_threshold: float = 0.1
 
     text_width: int = 128
     text_layers: int = 2
@@ -161,6 +166,8 @@ class WorldVLNConfig:
             )
         if not self.commitment_weight >= 0:
             raise ValueError(f"commitment_weight={self.commitment_weight} must be >= 0")
+        if not 0 <= self.dead_code_threshold < 1:
+            raise ValueError(f"dead_code_threshold={self.dead_code_threshold} must be in [0, 1)")
         for prefix in ("text", "wm", "decoder"):
             width, layers, heads = (getattr(self, f"{prefix}_{k}") for k in ("width", "layers", "heads"))
             _check_int(f"{prefix}_width", width, 2, 16384)

@@ -38,21 +38,36 @@ class QuantizerOutput:
 class MultiScaleQuantizer(nn.Module):
     """Residual quantiser over ``config.scale_grids`` with shared or per-scale codebooks."""
 
+    # Code usage is a moving average over about 1 / (1 - USAGE_DECAY) = 100 training steps. Dead codes
+    # are looked for every RESTART_EVERY steps; a restarted code starts again at the uniform share, so
+    # it has a couple of hundred steps to win assignments before it can count as dead again.
+    USAGE_DECAY = 0.99
+    RESTART_EVERY = 25
+
     def __init__(self, config: WorldVLNConfig) -> None:
         super().__init__()
         self.grids = config.scale_grids
         self.latent_size = (config.latent_height, config.latent_width)
         self.beta = config.commitment_weight
+        self.dead_code_threshold = config.dead_code_threshold
         n_books = 1 if config.codebook == "shared" else len(self.grids)
         self.codebooks = nn.Parameter(torch.randn(n_books, config.codebook_size, config.latent_dim) * 0.5)
+        # Training statistics only, not saved: zips and checkpoints keep their keys. After a resume the
+        # bias-corrected average is estimated again from the steps since.
+        self.register_buffer("usage", torch.zeros(n_books, config.codebook_size), persistent=False)
+        self.register_buffer("usage_updates", torch.zeros((), dtype=torch.long), persistent=False)
 
     @property
     def num_scales(self) -> int:
         return len(self.grids)
 
+    def book_index(self, scale: int) -> int:
+        """Index into ``codebooks`` of the codebook used at ``scale``."""
+        return min(scale, self.codebooks.shape[0] - 1)
+
     def codebook(self, scale: int) -> torch.Tensor:
         """(V, C) code vectors used at ``scale``."""
-        return self.codebooks[min(scale, self.codebooks.shape[0] - 1)]
+        return self.codebooks[self.book_index(scale)]
 
     def upsample(self, x: torch.Tensor) -> torch.Tensor:
         """(N, C, rows, cols) -> (N, C, h, w); identity at full size."""
@@ -77,7 +92,7 @@ class MultiScaleQuantizer(nn.Module):
         """Quantise ``z`` (N, C, h, w) with the first ``num_scales`` scales (default all)."""
         num_scales = self.num_scales if num_scales is None else num_scales
         f_hat = torch.zeros_like(z)
-        tokens = []
+        tokens, residuals = [], []
         for s in range(num_scales):
             residual = self.downsample(z.detach() - f_hat.detach(), s)
             n, c, rows, cols = residual.shape
@@ -86,10 +101,46 @@ class MultiScaleQuantizer(nn.Module):
             dist = flat.pow(2).sum(1, keepdim=True) - 2 * flat @ book.t() + book.pow(2).sum(1)[None]
             ids = dist.argmin(1).view(n, rows, cols)
             tokens.append(ids)
+            residuals.append(flat)
             f_hat = f_hat + self.upsample(self.lookup(s, ids))
         commitment = self.beta * F.mse_loss(z, f_hat.detach())
         codebook_loss = F.mse_loss(f_hat, z.detach())
+        if self.training and self.codebooks.requires_grad and self.dead_code_threshold > 0:
+            self._track_usage(tokens, residuals)
         return QuantizerOutput(tokens, z + (f_hat - z).detach(), commitment, codebook_loss)
+
+    @torch.no_grad()
+    def _track_usage(self, tokens: list[torch.Tensor], residuals: list[torch.Tensor]) -> None:
+        """Update the usage averages with this batch's assignments and, every ``RESTART_EVERY`` steps,
+        move dead codes onto residual vectors the batch quantised with their codebook (so each
+        restarted code is the nearest code of at least one real input).
+
+        :param tokens: per scale (N, rows_s, cols_s) ids, as :meth:`quantize` assigned them.
+        :param residuals: per scale (N * rows_s * cols_s, C), the vectors those ids quantised.
+        """
+        n_books, size = self.usage.shape
+        counts = torch.zeros_like(self.usage)
+        pools: list[list[torch.Tensor]] = [[] for _ in range(n_books)]
+        for s, (ids, flat) in enumerate(zip(tokens, residuals)):
+            b = self.book_index(s)
+            counts[b] += torch.bincount(ids.flatten(), minlength=size).to(counts.dtype)
+            pools[b].append(flat)
+        used = counts.sum(1, keepdim=True) > 0
+        share = counts / counts.sum(1, keepdim=True).clamp_min(1)
+        decay = self.USAGE_DECAY
+        self.usage.copy_(torch.where(used, decay * self.usage + (1 - decay) * share, self.usage))
+        self.usage_updates += 1
+        if int(self.usage_updates) % self.RESTART_EVERY:
+            return
+        debias = 1 - decay ** int(self.usage_updates)
+        dead = self.usage / debias < self.dead_code_threshold / size
+        for b in range(n_books):
+            codes = dead[b].nonzero().squeeze(1)
+            if not pools[b] or not len(codes):
+                continue
+            pool = torch.cat(pools[b])
+            self.codebooks[b, codes] = pool[torch.randint(len(pool), (len(codes),), device=pool.device)]
+            self.usage[b, codes] = debias / size
 
     def embed(self, tokens: list[torch.Tensor]) -> torch.Tensor:
         """Sum of the upsampled code vectors of the given scales (a prefix of all scales is allowed).

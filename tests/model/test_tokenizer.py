@@ -85,3 +85,47 @@ def test_reconstruction_error_falls_as_scales_are_added():
     assert latent_err[-1] < 0.2 * latent_err[0], latent_err
     assert all(b < a for a, b in zip(pixel_err, pixel_err[1:])), pixel_err
     assert pixel_err[-1] < 0.9 * pixel_err[0], pixel_err
+
+
+def _codes_in_use(quantizer, z: torch.Tensor) -> list[int]:
+    """Distinct codes the (eval-mode) quantizer assigns to ``z`` at each scale."""
+    quantizer.eval()
+    with torch.no_grad():
+        return [len(ids.unique()) for ids in quantizer.quantize(z).tokens]
+
+
+def _collapsed_quantizer(threshold: float):
+    """A quantizer whose codes all start far from the data, so one code wins every assignment."""
+    quantizer = VideoTokenizer(_config(dead_code_threshold=threshold, codebook_size=32)).quantizer
+    with torch.no_grad():
+        quantizer.codebooks.mul_(0.01).add_(5.0)
+    return quantizer
+
+
+def test_dead_codes_are_restarted_on_batch_residuals():
+    torch.manual_seed(0)
+    grid = _collapsed_quantizer(0.1).latent_size
+    z_eval = torch.randn(64, 8, *grid)
+    in_use = {}
+    for threshold in (0.0, 0.1):
+        torch.manual_seed(1)
+        quantizer = _collapsed_quantizer(threshold)
+        quantizer.train()
+        for _ in range(16 * quantizer.RESTART_EVERY):  # restarts only: no optimiser moves the codes
+            quantizer.quantize(torch.randn(16, 8, *grid))
+        in_use[threshold] = _codes_in_use(quantizer, z_eval)
+    assert max(in_use[0.0]) <= 2, in_use  # without restarts the far-away codes stay collapsed
+    assert in_use[0.1][-1] >= 16, in_use  # restarted codes are real residuals: most get used
+    assert sum(in_use[0.1]) > 4 * sum(in_use[0.0]), in_use
+
+
+def test_frozen_or_eval_quantizer_never_restarts():
+    torch.manual_seed(0)
+    for frozen in (True, False):
+        quantizer = _collapsed_quantizer(0.1)
+        quantizer.train(mode=frozen)  # frozen in train mode (a policy being trained), or eval mode
+        quantizer.requires_grad_(not frozen)
+        before = quantizer.codebooks.detach().clone()
+        for _ in range(2 * quantizer.RESTART_EVERY):
+            quantizer.quantize(torch.randn(16, 8, *quantizer.latent_size))
+        torch.testing.assert_close(quantizer.codebooks.detach(), before, rtol=0, atol=0)
