@@ -244,6 +244,25 @@ def test_snapshot_curve_benchmark_evaluates_every_snapshot(demos, tmp_path):
     assert "| 0.0001 min | fixed |" in (tmp_path / "curve.md").read_text()
 
 
+def test_codebook_benchmark_reports_every_variant_and_scale(demos, tmp_path):
+    script = os.path.join(os.path.dirname(__file__), os.pardir, "benchmarks", "tokenizer_codebook.py")
+    out = tmp_path / "codebook.json"
+    subprocess.run([sys.executable, script, "--demos", str(demos), "--preset", "tiny", "--steps", "2",
+                    "--eval-clips", "8", "--variant", "dead_code_threshold=0", "--variant",
+                    "dead_code_threshold=0.1,codebook='per_scale'", "--json", str(out)],
+                   check=True, capture_output=True)
+    records = json.loads(out.read_text())
+    assert [r["overrides"] for r in records] == [
+        {"dead_code_threshold": 0}, {"dead_code_threshold": 0.1, "codebook": "per_scale"}]
+    for r in records:
+        *scales, continuous = r["scales"]
+        assert [s["grid"] for s in scales] == [[1, 1], [2, 2], [4, 4]]  # 32x32 frames, 8x tokenizer
+        # 8 clips x 3 latent frames x cells: the counts are bounded by both the codebook and the cells.
+        assert all(1 <= s["codes_used"] <= min(32, 24 * s["grid"][0] ** 2) for s in scales)
+        assert all(1 <= s["perplexity"] <= s["codes_used"] + 1e-6 for s in scales)
+        assert continuous["scale"] == "continuous" and continuous["pixel_mse"] > 0
+
+
 def test_saved_zip_loads_in_ppo_and_starts_grpo_and_predicts_the_same(demos, tmp_path):
     trainer = Trainer(DemoData(demos), tmp_path, _config(final_eval_episodes=2), progress=False)
     model = trainer.run()
