@@ -107,7 +107,12 @@ def make_vec_env(task: str, config: HighwayBenchConfig):
 
 # ------------------------------------------------------------------------------------ learners
 def make_model(algo: str, env, config: HighwayBenchConfig, seed: int):
-    """GRPO with the WorldVLN policy or PPO with SB3's MultiInputPolicy, same rollout geometry."""
+    """GRPO with the WorldVLN policy or PPO with SB3's MultiInputPolicy, same rollout geometry.
+
+    PPO's frames and instruction ids are scaled to [0, 1] (:data:`~sb3_worldvln.mlp_baseline.MLP_POLICY_KWARGS`):
+    SB3 does not treat a (T, H, W, 3) history as an image, so unscaled it would feed raw 0-255 pixels
+    and 0-4095 ids into the MLP.
+    """
     common = dict(learning_rate=config.learning_rate, n_steps=config.n_steps, batch_size=config.batch_size,
                   n_epochs=config.n_epochs, seed=seed, device="cpu", verbose=0)
     if algo == "grpo":
@@ -118,7 +123,9 @@ def make_model(algo: str, env, config: HighwayBenchConfig, seed: int):
     if algo == "ppo":
         from stable_baselines3 import PPO
 
-        return PPO("MultiInputPolicy", env, **common)
+        from sb3_worldvln.mlp_baseline import MLP_POLICY_KWARGS
+
+        return PPO("MultiInputPolicy", env, policy_kwargs=MLP_POLICY_KWARGS, **common)
     raise ValueError(f"algo={algo!r} is not a learner; valid: {LEARNERS}")
 
 
@@ -295,7 +302,8 @@ def write_report(out: str, rows: Sequence[dict], config: HighwayBenchConfig, com
         f"minibatch {config.batch_size}, {config.n_epochs} epochs, lr {config.learning_rate:g}; GRPO groups of "
         f"{config.group_size}, WorldVLN preset `{config.preset}`; frames {config.height} x {config.width}. "
         f"SR (%) on test episodes 0-{config.eval_episodes - 1} (deterministic actions), mean ± std over "
-        "seeds; `random` = uniform random waypoints, `expert` = the env's `expert_action`.",
+        "seeds; `random` = uniform random waypoints, `expert` = the env's `expert_action`. PPO's frames "
+        "and instruction ids are scaled to [0, 1] (`MLP_POLICY_KWARGS`), as in the drone comparison.",
         "",
         f"Test episodes per instruction type: {episodes}.",
         "",
