@@ -17,7 +17,6 @@ literals, so ``codebook='per_scale'`` needs the quotes). The JSON holds one reco
 from __future__ import annotations
 
 import argparse
-import ast
 import json
 import tempfile
 import time
@@ -28,20 +27,13 @@ import torch
 from sb3_worldvln.io import atomic_write_text
 from sb3_worldvln.sft.data import DemoData
 from sb3_worldvln.sft.train import SFTConfig, Trainer
+from sb3_worldvln.sft_cli import model_override
 
 
 def parse_variant(text: str) -> dict:
-    """``"a=1,b='x'"`` -> ``{"a": 1, "b": "x"}``; an empty string is the preset unchanged."""
-    overrides = {}
-    for item in filter(None, text.split(",")):
-        name, sep, value = item.partition("=")
-        if not sep:
-            raise ValueError(f"variant item {item!r} is not name=value")
-        try:
-            overrides[name.strip()] = ast.literal_eval(value.strip())
-        except (ValueError, SyntaxError):
-            raise ValueError(f"variant item {item!r}: {value!r} is not a Python literal") from None
-    return overrides
+    """argparse type of ``--variant``: ``"a=1,b='x'"`` -> ``{"a": 1, "b": "x"}``; an empty string is the
+    preset unchanged."""
+    return dict(model_override(item) for item in text.split(",") if item)
 
 
 def perplexity(ids: np.ndarray, size: int) -> float:
@@ -105,7 +97,7 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--demos", required=True, help="demonstration folder (collect_demonstrations)")
     parser.add_argument("--preset", default="small", choices=["tiny", "small", "base"])
-    parser.add_argument("--variant", action="append", default=None,
+    parser.add_argument("--variant", action="append", default=None, type=parse_variant,
                         help="model overrides, e.g. dead_code_threshold=0 (repeatable; default: the preset)")
     parser.add_argument("--steps", type=int, default=900, help="tokenizer steps per variant")
     parser.add_argument("--eval-clips", type=int, default=512)
@@ -114,7 +106,7 @@ def main() -> int:
     args = parser.parse_args()
     if args.steps < 1 or args.eval_clips < 1:
         parser.error(f"--steps={args.steps} and --eval-clips={args.eval_clips} must be >= 1")
-    variants = [parse_variant(v) for v in (args.variant or [""])]
+    variants = args.variant or [{}]
 
     data = DemoData(args.demos)
     eval_index = np.random.default_rng(args.seed + 1).integers(0, len(data), args.eval_clips)

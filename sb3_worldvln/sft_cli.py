@@ -8,9 +8,31 @@ Example (the CPU default preset, 10 minutes of training, a final 100-episode val
 from __future__ import annotations
 
 import argparse
+import ast
 import os
 
 from sb3_worldvln.evaluation import SUITE_ALIASES
+
+
+def model_override(item: str) -> tuple[str, object]:
+    """argparse type of ``--model``: ``"codebook='per_scale'"`` -> ``("codebook", "per_scale")``.
+
+    The value is a Python literal (strings need quotes); the name must be a :class:`WorldVLNConfig` field.
+    """
+    from sb3_worldvln.model.config import WorldVLNConfig
+
+    name, sep, value = (part.strip() for part in item.partition("="))
+    if not sep:
+        raise argparse.ArgumentTypeError(f"model override {item!r} is not name=value")
+    valid = WorldVLNConfig.field_names()
+    if name not in valid:
+        raise argparse.ArgumentTypeError(f"model override {item!r}: {name!r} is not a WorldVLNConfig field; "
+                                         f"valid: {', '.join(valid)}")
+    try:
+        return name, ast.literal_eval(value)
+    except (ValueError, SyntaxError):
+        raise argparse.ArgumentTypeError(f"model override {item!r}: {value!r} is not a Python literal "
+                                         "(quote strings: codebook='per_scale')") from None
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -27,6 +49,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--width", type=int, default=64)
     parser.add_argument("--minutes", type=float, default=10.0, help="training wall-clock budget (all phases)")
     parser.add_argument("--preset", default="small", choices=("tiny", "small", "base"))
+    parser.add_argument("--model", action="append", default=[], metavar="NAME=VALUE", type=model_override,
+                        help="model config override on top of the preset, e.g. dead_code_threshold=0 (repeatable)")
     parser.add_argument("--batch-size", type=int, default=32)
     parser.add_argument("--lr", type=float, default=SFTConfig.lr)
     parser.add_argument("--decoder-latents", default=SFTConfig.decoder_latents, choices=("gt", "predicted", "both"),
@@ -51,15 +75,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from sb3_worldvln.model.config import make_config
     from sb3_worldvln.sft import SFTConfig, Trainer, collect_demonstrations
     from sb3_worldvln.sft.data import DemoData
 
+    overrides = dict(args.model)
+    try:  # the demonstrations take minutes: a bad override must fail before them, not after
+        make_config(args.preset, **{"height": args.height, "width": args.width, **overrides})
+    except (ValueError, TypeError) as error:
+        raise SystemExit(f"sb3-worldvln sft: error: --model: {error}") from None
     demos = args.demos or os.path.join(args.out, "demos")
     manifest = collect_demonstrations(args.suite, demos, args.episodes, seed=args.seed, n_envs=args.n_envs,
                                       noise_prob=args.noise_prob, height=args.height, width=args.width)
     print(f"[sft] demonstrations: {manifest['episodes']} episodes, {manifest['samples']} segments in {demos}")
     config = SFTConfig(
-        preset=args.preset, minutes=args.minutes, batch_size=args.batch_size, lr=args.lr,
+        preset=args.preset, model_overrides=overrides, minutes=args.minutes, batch_size=args.batch_size, lr=args.lr,
         decoder_latents=args.decoder_latents, predicted_grad=not args.no_predicted_grad, teacher=not args.no_teacher,
         eval_every_minutes=args.eval_every, eval_episodes=args.eval_episodes, final_eval_episodes=args.final_eval,
         checkpoint_minutes=args.checkpoint_minutes, snapshot_minutes=tuple(args.snapshot_minutes),

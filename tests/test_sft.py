@@ -318,3 +318,20 @@ def test_phase_budgets_split_the_minutes():
     assert cfg.phase_seconds("align") == pytest.approx(30)
     assert cfg.phase_seconds("main") == pytest.approx(390)
     assert SFTConfig(minutes=10, tokenizer_share=0.2, teacher=False).phase_seconds("teacher") == 0
+
+
+def test_sft_cli_model_overrides_reach_the_run_and_bad_ones_fail_before_demos(tmp_path):
+    from sb3_worldvln.cli import main
+
+    common = ["sft", "--suite", "uavflow", "--episodes", "2", "--n-envs", "2", "--height", "32", "--width", "32",
+              "--preset", "tiny", "--minutes", "0.01", "--no-teacher", "--final-eval", "0"]
+    for bad in ("foo=1", "dead_code_threshold=2", "codebook=per_scale"):
+        with pytest.raises(SystemExit):
+            main([*common, "--out", str(tmp_path / "bad"), "--model", bad])
+        assert not (tmp_path / "bad").exists()  # refused before any demonstration was collected
+    out = tmp_path / "run"
+    assert main([*common, "--out", str(out), "--model", "dead_code_threshold=0", "--model", "codebook='per_scale'"]) == 0
+    overrides = json.loads((out / "history.json").read_text())["config"]["model_overrides"]
+    assert overrides == {"dead_code_threshold": 0, "codebook": "per_scale"}
+    model = PPO.load(out / MODEL_ZIP, device="cpu")
+    assert model.policy.config.codebook == "per_scale" and model.policy.config.dead_code_threshold == 0
