@@ -330,7 +330,8 @@ def test_sft_cli_model_overrides_reach_the_run_and_bad_ones_fail_before_demos(tm
             main([*common, "--out", str(tmp_path / "bad"), "--model", bad])
         assert not (tmp_path / "bad").exists()  # refused before any demonstration was collected
     out = tmp_path / "run"
-    assert main([*common, "--out", str(out), "--model", "dead_code_threshold=0", "--model", "codebook='per_scale'"]) == 0
+    overrides = ["--model", "dead_code_threshold=0", "--model", "codebook='per_scale'"]
+    assert main([*common, "--out", str(out), *overrides]) == 0
     overrides = json.loads((out / "history.json").read_text())["config"]["model_overrides"]
     assert overrides == {"dead_code_threshold": 0, "codebook": "per_scale"}
     model = PPO.load(out / MODEL_ZIP, device="cpu")
