@@ -163,8 +163,17 @@ class WorldVLNPolicy(ActorCriticPolicy):
             log_std_init=self.log_std_init,
             optimizer_class=self.optimizer_class,
             optimizer_kwargs=self.optimizer_kwargs,
-            **self.config_overrides,
+            **self.resolved_kwargs(),
         )
+
+    def resolved_kwargs(self) -> dict[str, Any]:
+        """Every :class:`~sb3_worldvln.model.config.WorldVLNConfig` field of this policy, spelled out.
+
+        Algorithms put these into their ``policy_kwargs`` (GRPO does; ``sft`` does for its PPO zips),
+        so a saved zip rebuilds these exact sizes even if the preset it named is redefined later: a
+        zip otherwise holds only the preset's name and the overrides it was given.
+        """
+        return self.config.to_dict()
 
     # --------------------------------------------------------------------------------------- pieces
     @property

@@ -213,6 +213,26 @@ def test_bad_spaces_and_overrides_raise():
         WorldVLNPolicy(env.observation_space, env.action_space, lambda _: 1e-3, preset="tiny", wm_depth=3)
 
 
+def test_grpo_and_policy_zips_keep_their_sizes_when_the_preset_changes(tmp_path, monkeypatch):
+    from sb3_worldvln import GRPO
+    from sb3_worldvln.model import config as model_config
+
+    env = make_vec_env(FakeWorldVLNEnv, n_envs=2, seed=0)
+    model = GRPO(WorldVLNPolicy, env, n_steps=4, group_size=2, batch_size=8, seed=0,
+                 policy_kwargs={"preset": "tiny", "wm_layers": 1})
+    obs = env.reset()
+    expected = model.predict(obs, deterministic=True)[0]
+    model.save(tmp_path / "grpo.zip")
+    model.policy.save(tmp_path / "policy.pt")
+    # A later release redefines "tiny": zips saved before must still rebuild the sizes they were saved with.
+    monkeypatch.setitem(model_config.PRESETS, "tiny", {**model_config.PRESETS["tiny"], "wm_width": 48,
+                                                       "latent_dim": 4, "codebook_size": 16})
+    assert model_config.make_config("tiny").wm_width == 48
+    for loaded in (GRPO.load(tmp_path / "grpo.zip", env=env).policy, WorldVLNPolicy.load(tmp_path / "policy.pt")):
+        assert loaded.config == model.policy.config
+        np.testing.assert_allclose(loaded.predict(obs, deterministic=True)[0], expected, atol=1e-6)
+
+
 def test_ppo_trains_and_save_load_predicts_identically(tmp_path):
     env = make_vec_env(FakeWorldVLNEnv, n_envs=2, seed=0)
     model = PPO(WorldVLNPolicy, env, n_steps=8, batch_size=8, n_epochs=1, seed=0,

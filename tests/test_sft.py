@@ -273,6 +273,7 @@ def test_saved_zip_loads_in_ppo_and_starts_grpo_and_predicts_the_same(demos, tmp
     expected, _ = model.predict(obs, deterministic=True)
     loaded = PPO.load(path, env=env, device="cpu")
     np.testing.assert_allclose(loaded.predict(obs, deterministic=True)[0], expected, atol=1e-6)
+    assert loaded.policy_kwargs["wm_width"] == model.policy.config.wm_width  # sizes spelled out, not only "tiny"
     fresh = GRPO("WorldVLNPolicy", env, device="cpu", policy_kwargs=dict(preset="tiny"))
     fresh.set_parameters(str(path), exact_match=False)
     np.testing.assert_allclose(fresh.predict(obs, deterministic=True)[0], expected, atol=1e-6)

@@ -260,6 +260,8 @@ class GRPO(OnPolicyAlgorithm):
             self.observation_space, self.action_space, self.lr_schedule, use_sde=False, **self.policy_kwargs
         )
         self.policy = self.policy.to(self.device)
+        if callable(getattr(self.policy, "resolved_kwargs", None)):  # zips keep the sizes, not only a preset name
+            self.policy_kwargs = {**self.policy_kwargs, **self.policy.resolved_kwargs()}
         self._freeze_blocks()
         self.ref_policy = _reference_of(self.policy)
         self.clip_range = FloatSchedule(self.clip_range)

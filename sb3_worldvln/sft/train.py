@@ -153,8 +153,10 @@ def build_model(env_config: dict, preset: str, model_overrides: dict | None = No
     from sb3_worldvln.policy import WorldVLNPolicy
 
     env = AerialVLNVecEnv(1, **env_config)
-    return PPO(WorldVLNPolicy, env, n_steps=16, batch_size=16, seed=seed, device="cpu",
-               policy_kwargs=dict(preset=preset, **(model_overrides or {})))
+    model = PPO(WorldVLNPolicy, env, n_steps=16, batch_size=16, seed=seed, device="cpu",
+                policy_kwargs=dict(preset=preset, **(model_overrides or {})))
+    model.policy_kwargs = {**model.policy_kwargs, **model.policy.resolved_kwargs()}  # a self-contained zip
+    return model
 
 
 class Trainer:
