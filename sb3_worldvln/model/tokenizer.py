@@ -8,6 +8,10 @@ Each latent frame (C, h, w) is quantised coarse to fine, VAR / Infinity style: a
 residual ``z - f_hat`` is area-downsampled to the scale's grid, each cell is replaced by its nearest
 code, and the code map is upsampled (bilinear) back to (h, w) and added to ``f_hat``. Tokens of scale s
 are ``(B, T_lat, rows_s, cols_s)`` int64 code ids; ``embed`` sums their upsampled code vectors.
+
+While the tokenizer trains, codes that stop winning assignments are restarted on residual vectors of
+the batch (``dead_code_threshold``): codes only move when chosen, so without restarts most of the
+codebook never left its random initialisation and the latents used a handful of codes.
 """
 
 from __future__ import annotations
