@@ -8,6 +8,7 @@ input divided by its upper bound first (frames to [0, 1] like SB3 images; float 
 ``state`` pass unchanged)::
 
     PPO("MultiInputPolicy", env, policy_kwargs=MLP_POLICY_KWARGS)
+    PPO(ScaledMultiInputPolicy, env)  # the same, by a name rl_zoo3's yaml can hold
 """
 
 from __future__ import annotations
@@ -15,7 +16,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 from gymnasium import spaces
-from stable_baselines3.common.torch_layers import CombinedExtractor
+from stable_baselines3.common.policies import MultiInputActorCriticPolicy
+from stable_baselines3.common.torch_layers import BaseFeaturesExtractor, CombinedExtractor
 
 
 class ScaledIntegerExtractor(CombinedExtractor):
@@ -35,3 +37,15 @@ class ScaledIntegerExtractor(CombinedExtractor):
 
 
 MLP_POLICY_KWARGS = {"features_extractor_class": ScaledIntegerExtractor}
+
+
+class ScaledMultiInputPolicy(MultiInputActorCriticPolicy):
+    """SB3's ``MultiInputPolicy`` with :class:`ScaledIntegerExtractor` as its default extractor.
+
+    The same baseline as ``policy_kwargs=MLP_POLICY_KWARGS``, but nameable by its dotted path where a
+    config cannot hold a class (rl_zoo3's yaml: ``policy: 'sb3_worldvln.mlp_baseline.ScaledMultiInputPolicy'``).
+    """
+
+    def __init__(self, *args, features_extractor_class: type[BaseFeaturesExtractor] = ScaledIntegerExtractor,
+                 **kwargs) -> None:
+        super().__init__(*args, features_extractor_class=features_extractor_class, **kwargs)

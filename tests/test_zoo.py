@@ -48,7 +48,7 @@ def test_register_adds_grpo_to_rl_zoo3():
     assert set(params) <= set(inspect.signature(GRPO).parameters)
 
 
-@pytest.mark.parametrize("name,algo", [("grpo.yml", GRPO), ("ppo.yml", PPO)])
+@pytest.mark.parametrize("name,algo", [("grpo.yml", GRPO), ("ppo.yml", PPO), ("ppo_mlp.yml", PPO)])
 def test_configs_name_every_env_and_only_valid_arguments(name, algo):
     config = yaml.safe_load((CONFIGS / name).read_text())
     assert set(ENV_IDS) <= set(config)
@@ -56,12 +56,31 @@ def test_configs_name_every_env_and_only_valid_arguments(name, algo):
     for env_id in ENV_IDS:
         entry = config[env_id]
         assert set(entry) <= valid, set(entry) - valid
+        if name == "ppo_mlp.yml":
+            # The baseline is ppo.yml with the policy swapped: the same settings otherwise.
+            ppo = yaml.safe_load((CONFIGS / "ppo.yml").read_text())[env_id]
+            assert {k: v for k, v in ppo.items() if k not in ("policy", "policy_kwargs")} == {
+                k: v for k, v in entry.items() if k != "policy"}
+            assert get_class_by_name(entry["policy"]).__name__ == "ScaledMultiInputPolicy"
+            continue
         assert eval(entry["policy_kwargs"])["preset"] in ("tiny", "small", "base")
         if algo is GRPO:
             assert entry["n_envs"] % entry["group_size"] == 0
         else:
             # PPO names the policy by its dotted path, which rl_zoo3 imports.
             assert get_class_by_name(entry["policy"]).__name__ == "WorldVLNPolicy"
+
+
+def test_mlp_baseline_config_trains_on_scaled_inputs(tmp_path):
+    from sb3_worldvln.mlp_baseline import ScaledIntegerExtractor
+
+    logs = str(tmp_path / "logs")
+    zoo.train(["--algo", "ppo", "-conf", str(CONFIGS / "ppo_mlp.yml"), *TINY, "-f", logs, "--eval-freq", "-1",
+               "--hyperparams", "n_envs:4", "n_steps:2", "batch_size:8", "n_epochs:1"])
+    model = PPO.load(tmp_path / "logs" / "ppo" / "worldvln-UAVFlow-v0_1" / "worldvln-UAVFlow-v0.zip")
+    extractor = model.policy.features_extractor
+    assert isinstance(extractor, ScaledIntegerExtractor)
+    assert extractor.scales == {"frames": 255.0, "instruction": 4095.0}
 
 
 @pytest.mark.parametrize("env_id", ["worldvln/UAVFlow-v0", "worldvln/HighwayInstruct-v0"])

@@ -1,7 +1,5 @@
-# rl_zoo3 hyperparameters for PPO with the WorldVLN policy, one key per env id. The MLP baseline is
-# policy: 'MultiInputPolicy' with policy_kwargs removed; SB3 then scales no input (it scales only
-# (H, W, C) image spaces, and rl_zoo3 cannot name a custom extractor in policy_kwargs), so its frames
-# reach the MLP as 0-255. `sb3-worldvln compare` builds it with sb3_worldvln.mlp_baseline.MLP_POLICY_KWARGS.
+# rl_zoo3 hyperparameters for PPO with the WorldVLN policy, one key per env id (the MLP baseline with
+# the same settings is ppo_mlp.yml).
 #   sb3-worldvln zoo train --algo ppo --env worldvln/UAVFlow-v0 -conf zoo_configs/ppo.yml
 # The policy is named by its dotted path, which rl_zoo3 imports.
 

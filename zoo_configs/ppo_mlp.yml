@@ -1,0 +1,66 @@
+# rl_zoo3 hyperparameters for the PPO MLP baseline, one key per env id: the same settings as ppo.yml
+# with SB3's MultiInputPolicy in place of the WorldVLN policy. ScaledMultiInputPolicy is
+# MultiInputPolicy with frames and instruction ids scaled to [0, 1] (SB3 scales only (H, W, C) image
+# spaces, so the stock policy would feed raw 0-255 pixels and 0-4095 ids to its MLP); it is the
+# baseline `sb3-worldvln compare` and `bench highway` build.
+#   sb3-worldvln zoo train --algo ppo --env worldvln/UAVFlow-v0 -conf zoo_configs/ppo_mlp.yml
+
+worldvln/UAVFlow-v0:
+  n_envs: 16
+  n_timesteps: !!float 2e5
+  policy: 'sb3_worldvln.mlp_baseline.ScaledMultiInputPolicy'
+  learning_rate: lin_3e-4
+  n_steps: 32
+  batch_size: 64
+  n_epochs: 4
+  gamma: 0.99
+  gae_lambda: 0.95
+  clip_range: 0.2
+  ent_coef: 0.0
+  vf_coef: 0.5
+  max_grad_norm: 0.5
+
+worldvln/IndoorUAV-v0:
+  n_envs: 16
+  n_timesteps: !!float 2e5
+  policy: 'sb3_worldvln.mlp_baseline.ScaledMultiInputPolicy'
+  learning_rate: lin_3e-4
+  n_steps: 32
+  batch_size: 64
+  n_epochs: 4
+  gamma: 0.99
+  gae_lambda: 0.95
+  clip_range: 0.2
+  ent_coef: 0.0
+  vf_coef: 0.5
+  max_grad_norm: 0.5
+
+# Instruction-conditioned highway-env tasks: (K, 2) segments (acceleration, steering), episodes of
+# at most 10 segments (DrivingConfig.max_segments).
+worldvln/HighwayInstruct-v0:
+  n_envs: 8
+  n_timesteps: !!float 1e5
+  policy: 'sb3_worldvln.mlp_baseline.ScaledMultiInputPolicy'
+  learning_rate: lin_3e-4
+  n_steps: 32
+  batch_size: 64
+  n_epochs: 4
+  gamma: 0.99
+  gae_lambda: 0.95
+  clip_range: 0.2
+  ent_coef: 0.0
+  max_grad_norm: 0.5
+
+worldvln/ParkingInstruct-v0:
+  n_envs: 8
+  n_timesteps: !!float 1e5
+  policy: 'sb3_worldvln.mlp_baseline.ScaledMultiInputPolicy'
+  learning_rate: lin_3e-4
+  n_steps: 32
+  batch_size: 64
+  n_epochs: 4
+  gamma: 0.99
+  gae_lambda: 0.95
+  clip_range: 0.2
+  ent_coef: 0.0
+  max_grad_norm: 0.5
