@@ -116,8 +116,8 @@ class MultiScaleQuantizer(nn.Module):
     @torch.no_grad()
     def _track_usage(self, tokens: list[torch.Tensor], residuals: list[torch.Tensor]) -> None:
         """Update the usage averages with this batch's assignments and, every ``RESTART_EVERY`` steps,
-        move dead codes onto residual vectors the batch quantised with their codebook (so each
-        restarted code is the nearest code of at least one real input).
+        move dead codes onto residual vectors the batch quantised with their codebook (so a restarted
+        code starts where real inputs are, not at its random initialisation).
 
         :param tokens: per scale (N, rows_s, cols_s) ids, as :meth:`quantize` assigned them.
         :param residuals: per scale (N * rows_s * cols_s, C), the vectors those ids quantised.
