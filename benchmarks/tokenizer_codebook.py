@@ -11,7 +11,9 @@ MSE of the unquantised latent decoded (the floor of the scales)::
         --variant dead_code_threshold=0 --variant dead_code_threshold=0.1 --json codebook.json
 
 A variant is a comma-separated list of model overrides (``name=value``; values are parsed as Python
-literals, so ``codebook='per_scale'`` needs the quotes). The JSON holds one record per variant.
+literals, so ``codebook='per_scale'`` needs the quotes). ``--model`` instead reports the tokenizers of
+trained model zips (e.g. stage-1 runs' ``model.zip``) on the same clips, training nothing. The JSON
+holds one record per variant or model.
 """
 
 from __future__ import annotations
@@ -80,11 +82,21 @@ def run_variant(data: DemoData, preset: str, overrides: dict, steps: int, eval_i
                 "scales": codebook_report(trainer.tokenizer, data.segment_frames(eval_index))}
 
 
+def model_record(path: str, clips: np.ndarray) -> dict:
+    """The codebook report of the tokenizer inside the model zip at ``path``."""
+    from sb3_worldvln.checkpoints import load_model
+
+    policy = load_model(path).policy
+    return {"model": path, "overrides": {}, "codebook_size": policy.config.codebook_size,
+            "dead_code_threshold": policy.config.dead_code_threshold,
+            "scales": codebook_report(policy.extractor.tokenizer, clips)}
+
+
 def format_records(records: list[dict]) -> str:
     lines = ["| Variant | Scale | Grid | Codes used | Perplexity | Pixel MSE (scales <= s) |",
              "|---|---|---|---|---|---|"]
     for r in records:
-        name = ", ".join(f"{k}={v}" for k, v in r["overrides"].items()) or "preset"
+        name = r.get("model") or ", ".join(f"{k}={v}" for k, v in r["overrides"].items()) or "preset"
         for s in r["scales"]:
             used = "-" if s["codes_used"] is None else f"{s['codes_used']} / {r['codebook_size']}"
             ppl = "-" if s["perplexity"] is None else f"{s['perplexity']:.1f}"
@@ -99,6 +111,8 @@ def main() -> int:
     parser.add_argument("--preset", default="small", choices=["tiny", "small", "base"])
     parser.add_argument("--variant", action="append", default=None, type=parse_variant,
                         help="model overrides, e.g. dead_code_threshold=0 (repeatable; default: the preset)")
+    parser.add_argument("--model", nargs="+", default=None,
+                        help="report the tokenizers of these model zips instead of training variants")
     parser.add_argument("--steps", type=int, default=900, help="tokenizer steps per variant")
     parser.add_argument("--eval-clips", type=int, default=512)
     parser.add_argument("--seed", type=int, default=0)
@@ -106,13 +120,17 @@ def main() -> int:
     args = parser.parse_args()
     if args.steps < 1 or args.eval_clips < 1:
         parser.error(f"--steps={args.steps} and --eval-clips={args.eval_clips} must be >= 1")
-    variants = args.variant or [{}]
+    if args.model and args.variant:
+        parser.error("--model reports trained tokenizers and --variant trains new ones: give one of them")
 
     data = DemoData(args.demos)
     eval_index = np.random.default_rng(args.seed + 1).integers(0, len(data), args.eval_clips)
     records = []
-    for overrides in variants:
-        records.append(run_variant(data, args.preset, overrides, args.steps, eval_index, args.seed))
+    for item in args.model or args.variant or [{}]:
+        if args.model:
+            records.append(model_record(item, data.segment_frames(eval_index)))
+        else:
+            records.append(run_variant(data, args.preset, item, args.steps, eval_index, args.seed))
         atomic_write_text(args.json, json.dumps(records, indent=1) + "\n")
     print(format_records(records))
     return 0

@@ -261,6 +261,12 @@ def test_codebook_benchmark_reports_every_variant_and_scale(demos, tmp_path):
         assert all(1 <= s["codes_used"] <= min(32, 24 * s["grid"][0] ** 2) for s in scales)
         assert all(1 <= s["perplexity"] <= s["codes_used"] + 1e-6 for s in scales)
         assert continuous["scale"] == "continuous" and continuous["pixel_mse"] > 0
+    # --model reports a trained model's own tokenizer on the same clips.
+    Trainer(DemoData(demos), tmp_path / "run", _config(), progress=False).run()
+    subprocess.run([sys.executable, script, "--demos", str(demos), "--eval-clips", "8", "--model",
+                    str(tmp_path / "run" / MODEL_ZIP), "--json", str(out)], check=True, capture_output=True)
+    (record,) = json.loads(out.read_text())
+    assert record["model"].endswith(MODEL_ZIP) and record["codebook_size"] == 32 and len(record["scales"]) == 4
 
 
 def test_saved_zip_loads_in_ppo_and_starts_grpo_and_predicts_the_same(demos, tmp_path):
