@@ -66,8 +66,7 @@ def codebook_report(tokenizer, clips: np.ndarray) -> list[dict]:
     return rows
 
 
-def run_variant(data: DemoData, preset: str, overrides: dict, steps: int, eval_index: np.ndarray,
-                seed: int) -> dict:
+def run_variant(data: DemoData, preset: str, overrides: dict, steps: int, clips: np.ndarray, seed: int) -> dict:
     with tempfile.TemporaryDirectory() as out:
         trainer = Trainer(data, out, SFTConfig(preset=preset, model_overrides=overrides, seed=seed), progress=False)
         rng = np.random.default_rng(seed)
@@ -79,7 +78,7 @@ def run_variant(data: DemoData, preset: str, overrides: dict, steps: int, eval_i
         trainer.tokenizer.requires_grad_(False)
         return {"preset": preset, "overrides": overrides, "steps": steps, "train_seconds": seconds,
                 "codebook_size": trainer.mconfig.codebook_size, "final_losses": losses,
-                "scales": codebook_report(trainer.tokenizer, data.segment_frames(eval_index))}
+                "scales": codebook_report(trainer.tokenizer, clips)}
 
 
 def model_record(path: str, clips: np.ndarray) -> dict:
@@ -124,13 +123,13 @@ def main() -> int:
         parser.error("--model reports trained tokenizers and --variant trains new ones: give one of them")
 
     data = DemoData(args.demos)
-    eval_index = np.random.default_rng(args.seed + 1).integers(0, len(data), args.eval_clips)
+    clips = data.segment_frames(np.random.default_rng(args.seed + 1).integers(0, len(data), args.eval_clips))
     records = []
     for item in args.model or args.variant or [{}]:
         if args.model:
-            records.append(model_record(item, data.segment_frames(eval_index)))
+            records.append(model_record(item, clips))
         else:
-            records.append(run_variant(data, args.preset, item, args.steps, eval_index, args.seed))
+            records.append(run_variant(data, args.preset, item, args.steps, clips, args.seed))
         atomic_write_text(args.json, json.dumps(records, indent=1) + "\n")
     print(format_records(records))
     return 0
