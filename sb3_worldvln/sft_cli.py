@@ -36,7 +36,7 @@ def model_override(item: str) -> tuple[str, object]:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from sb3_worldvln.sft.train import SFTConfig
+    from sb3_worldvln.sft.train import LR_SCHEDULES, SFTConfig
 
     parser.add_argument("--suite", default="uavflow", choices=sorted(SUITE_ALIASES))
     parser.add_argument("--out", required=True, help="run folder: demos/, checkpoint.pt, tokens.npz, tb/, model.zip")
@@ -45,6 +45,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--n-envs", type=int, default=32, help="episodes simulated side by side while collecting")
     parser.add_argument("--noise-prob", type=float, default=0.0,
                         help="DAgger-style: share of segments executing a perturbed action (labels stay expert)")
+    parser.add_argument("--instructions", default="fixed", metavar="{fixed,open,mixed,FILE}",
+                        help="phrasing of the demonstrations' instructions: mixed = Fixed or Open per episode, "
+                             "or a file of user templates (default: %(default)s)")
     parser.add_argument("--height", type=int, default=64)
     parser.add_argument("--width", type=int, default=64)
     parser.add_argument("--minutes", type=float, default=10.0, help="training wall-clock budget (all phases)")
@@ -53,6 +56,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="model config override on top of the preset, e.g. dead_code_threshold=0 (repeatable)")
     parser.add_argument("--batch-size", type=int, default=32)
     parser.add_argument("--lr", type=float, default=SFTConfig.lr)
+    parser.add_argument("--lr-schedule", default=SFTConfig.lr_schedule, choices=LR_SCHEDULES,
+                        help="main-phase learning rate over its budget (cosine: down to --lr-final-ratio x --lr)")
+    parser.add_argument("--lr-final-ratio", type=float, default=SFTConfig.lr_final_ratio)
     parser.add_argument("--decoder-latents", default=SFTConfig.decoder_latents, choices=("gt", "predicted", "both"),
                         help="what the action decoder trains on: ground-truth or the world model's predicted latents")
     parser.add_argument("--no-predicted-grad", action="store_true",
@@ -86,10 +92,12 @@ def run(args: argparse.Namespace) -> int:
         raise SystemExit(f"sb3-worldvln sft: error: --model: {error}") from None
     demos = args.demos or os.path.join(args.out, "demos")
     manifest = collect_demonstrations(args.suite, demos, args.episodes, seed=args.seed, n_envs=args.n_envs,
-                                      noise_prob=args.noise_prob, height=args.height, width=args.width)
+                                      noise_prob=args.noise_prob, instructions=args.instructions,
+                                      height=args.height, width=args.width)
     print(f"[sft] demonstrations: {manifest['episodes']} episodes, {manifest['samples']} segments in {demos}")
     config = SFTConfig(
         preset=args.preset, model_overrides=overrides, minutes=args.minutes, batch_size=args.batch_size, lr=args.lr,
+        lr_schedule=args.lr_schedule, lr_final_ratio=args.lr_final_ratio,
         decoder_latents=args.decoder_latents, predicted_grad=not args.no_predicted_grad, teacher=not args.no_teacher,
         eval_every_minutes=args.eval_every, eval_episodes=args.eval_episodes, final_eval_episodes=args.final_eval,
         checkpoint_minutes=args.checkpoint_minutes, snapshot_minutes=tuple(args.snapshot_minutes),

@@ -107,6 +107,32 @@ def test_dagger_noise_executes_perturbed_actions_with_expert_labels(tmp_path):
         _, _, _, infos = core.step(core.check_actions(data.action[i][None]))
 
 
+def test_mixed_instructions_phrase_each_episode_fixed_or_open_as_its_env_reset_does(tmp_path):
+    collect_demonstrations("uavflow", tmp_path, 16, n_envs=4, progress=False, instructions="mixed", **ENV)
+    data = DemoData(tmp_path)
+    spec = DemoData(tmp_path).manifest["spec"]
+    assert spec["instructions"] == "mixed"
+    styles = []
+    core = SimulatorCore(EnvConfig.from_kwargs(suite="uavflow", **ENV), 1)
+    for e, episode_id in enumerate(data.episode_ids):
+        first = np.flatnonzero(data.sample_episode == e)[0]
+        texts = {}
+        for style in ("fixed", "open"):
+            core.reset_slots([0], [np.random.default_rng(0)], [{"episode_id": int(episode_id), "instructions": style}])
+            texts[style] = core.observations()["instruction"][0]
+        assert not np.array_equal(texts["fixed"], texts["open"])
+        matches = [s for s, ids in texts.items() if np.array_equal(ids, data.instruction[first])]
+        assert len(matches) == 1
+        styles.append(matches[0])
+    assert 4 <= styles.count("open") <= 12  # about half of 16, drawn per episode
+
+
+def test_demo_instructions_must_be_a_style_or_a_file(tmp_path):
+    with pytest.raises(ValueError, match="instructions='paraphrased' is neither one of"):
+        collect_demonstrations("uavflow", tmp_path / "d", 2, progress=False, instructions="paraphrased", **ENV)
+    assert not (tmp_path / "d").exists()
+
+
 def test_token_cache_equals_the_extractors_clip_tokens(demos, tmp_path):
     trainer = Trainer(DemoData(demos), tmp_path, _config(max_steps=dict(tokenizer=1, main=0)), progress=False)
     trainer.run()
@@ -311,11 +337,34 @@ def test_sft_command_collects_trains_and_reports_val_sr(tmp_path, capsys):
         (dict(tokenizer_lr=0.0), "tokenizer_lr=0.0 must be > 0"),
         (dict(snapshot_minutes=(30, 10)), "snapshot_minutes=\\(30.0, 10.0\\) must be positive and strictly"),
         (dict(snapshot_minutes=(0,)), "snapshot_minutes=\\(0.0,\\) must be positive"),
+        (dict(lr_schedule="linear"), "lr_schedule='linear' is not valid; choose one of"),
+        (dict(lr_final_ratio=1.5), "lr_final_ratio=1.5 is out of range"),
     ],
 )
 def test_config_errors_name_the_bad_value(kwargs, message):
     with pytest.raises(ValueError, match=message):
         SFTConfig(**kwargs)
+
+
+def test_cosine_lr_decays_from_lr_to_the_final_ratio_over_the_main_budget(demos, tmp_path):
+    cfg = SFTConfig(lr=1e-3, lr_schedule="cosine", lr_final_ratio=0.1)
+    assert cfg.main_lr(0.0) == pytest.approx(1e-3)
+    assert cfg.main_lr(0.5) == pytest.approx(1e-3 * (0.1 + 0.9 * 0.5))  # cos(pi / 2) = 0
+    assert cfg.main_lr(1.0) == pytest.approx(1e-4)
+    assert cfg.main_lr(2.0) == pytest.approx(1e-4)  # clamped past the budget
+    assert SFTConfig(lr=1e-3).main_lr(0.7) == 1e-3  # constant by default
+    # In a run the step budget sets the progress: main step s (from 0) of 4 trains at main_lr(s / 4).
+    trainer = Trainer(DemoData(demos), tmp_path, _config(lr=1e-3, lr_schedule="cosine",
+                                                        max_steps=dict(tokenizer=1, main=4)), progress=False)
+    seen, main_step = [], trainer.main_step
+
+    def recording_step(index):
+        seen.append(trainer.optimizers["main"].param_groups[0]["lr"])
+        return main_step(index)
+
+    trainer.main_step = recording_step
+    trainer.run()
+    assert seen == pytest.approx([cfg.main_lr(s / 4) for s in range(4)])
 
 
 def test_phase_budgets_split_the_minutes():
@@ -327,7 +376,7 @@ def test_phase_budgets_split_the_minutes():
     assert SFTConfig(minutes=10, tokenizer_share=0.2, teacher=False).phase_seconds("teacher") == 0
 
 
-def test_sft_cli_model_overrides_reach_the_run_and_bad_ones_fail_before_demos(tmp_path):
+def test_sft_cli_options_reach_the_run_and_bad_model_overrides_fail_before_demos(tmp_path):
     from sb3_worldvln.cli import main
 
     common = ["sft", "--suite", "uavflow", "--episodes", "2", "--n-envs", "2", "--height", "32", "--width", "32",
@@ -338,8 +387,10 @@ def test_sft_cli_model_overrides_reach_the_run_and_bad_ones_fail_before_demos(tm
         assert not (tmp_path / "bad").exists()  # refused before any demonstration was collected
     out = tmp_path / "run"
     overrides = ["--model", "dead_code_threshold=0", "--model", "codebook='per_scale'"]
-    assert main([*common, "--out", str(out), *overrides]) == 0
-    overrides = json.loads((out / "history.json").read_text())["config"]["model_overrides"]
-    assert overrides == {"dead_code_threshold": 0, "codebook": "per_scale"}
+    assert main([*common, "--out", str(out), *overrides, "--lr-schedule", "cosine", "--instructions", "mixed"]) == 0
+    config = json.loads((out / "history.json").read_text())["config"]
+    assert config["model_overrides"] == {"dead_code_threshold": 0, "codebook": "per_scale"}
+    assert config["lr_schedule"] == "cosine"
+    assert DemoData(out / "demos").manifest["spec"]["instructions"] == "mixed"
     model = PPO.load(out / MODEL_ZIP, device="cpu")
     assert model.policy.config.codebook == "per_scale" and model.policy.config.dead_code_threshold == 0

@@ -35,6 +35,7 @@ from sb3_worldvln.evaluation import SUITE_ALIASES
 from sb3_worldvln.io import atomic_write_bytes, atomic_write_text
 
 MANIFEST = "manifest.json"
+INSTRUCTION_STYLES = ("fixed", "open", "mixed")
 
 
 @dataclass
@@ -47,7 +48,9 @@ class DemoSpec:
     :param first_episode: id of the first episode (ids are consecutive).
     :param shard_episodes: episodes per shard.
     :param seed: seed of the noise (per shard: ``seed`` and the shard index).
-    :param instructions: ``"fixed"``, ``"open"`` or a user file.
+    :param instructions: ``"fixed"``, ``"open"``, ``"mixed"`` or a user file. ``"mixed"`` gives each
+        episode the Fixed or an Open phrasing with equal odds (drawn from ``seed`` and the episode id):
+        a policy trained on Fixed phrasings alone reached a third of its Fixed SR on Open ones.
     :param noise_prob: probability that a segment executes a perturbed action (DAgger-style states off
         the expert path; the label stays the oracle's action from the visited state).
     :param noise_scale: standard deviation of the Gaussian perturbation, normalised action units.
@@ -75,6 +78,9 @@ class DemoSpec:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
                 raise ValueError(f"{name}={value!r} must be an integer >= {low}")
+        if self.instructions not in INSTRUCTION_STYLES and not os.path.isfile(self.instructions):
+            raise ValueError(f"instructions={self.instructions!r} is neither one of {INSTRUCTION_STYLES} nor a "
+                             "file of user templates")
         if not 0 <= self.noise_prob <= 1:
             raise ValueError(f"noise_prob={self.noise_prob} is out of range; valid: [0, 1]")
         if not self.noise_scale >= 0:
@@ -88,6 +94,12 @@ class DemoSpec:
 
     def make_env_config(self) -> EnvConfig:
         return EnvConfig.from_kwargs(suite=self.suite, **self.env_config)
+
+    def episode_instructions(self, episode_id: int) -> str:
+        """The instruction source of episode ``episode_id`` (``"mixed"`` resolved per episode)."""
+        if self.instructions != "mixed":
+            return self.instructions
+        return "open" if np.random.default_rng([self.seed, episode_id]).random() < 0.5 else "fixed"
 
     @property
     def n_shards(self) -> int:
@@ -135,8 +147,7 @@ def collect_demonstrations(
             continue
         ids = spec.shard_ids(shard)
         if core is None or core.num_slots != min(n_envs, len(ids)):
-            core = SimulatorCore(spec.make_env_config(), min(n_envs, len(ids)), split=spec.split,
-                                 instructions=spec.instructions)
+            core = SimulatorCore(spec.make_env_config(), min(n_envs, len(ids)), split=spec.split)
         arrays = _rollout(core, spec, ids, np.random.default_rng([spec.seed, shard]), bar)
         name = f"shard_{shard:05d}.npz"
         buffer = io.BytesIO()
@@ -198,7 +209,8 @@ def _rollout(core: SimulatorCore, spec: DemoSpec, ids: list[int], rng: np.random
         opts = []
         for i in slots:
             slot_episode[i] = pending.pop(0)
-            opts.append({"episode_id": slot_episode[i], "split": spec.split})
+            opts.append({"episode_id": slot_episode[i], "split": spec.split,
+                         "instructions": spec.episode_instructions(slot_episode[i])})
         infos = core.reset_slots(slots, [seed_rng] * len(slots), opts)
         for i, info in zip(slots, infos):
             videos[slot_episode[i]] = [core.frames[i, :1].copy()]

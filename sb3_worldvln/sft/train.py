@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import io
 import json
+import math
 import os
 import resource
 import time
@@ -42,6 +43,7 @@ from sb3_worldvln.sft.data import DemoData, TokenCache
 
 PHASES = ("tokenizer", "cache", "teacher", "align", "main")
 DECODER_LATENTS = ("gt", "predicted", "both")
+LR_SCHEDULES = ("constant", "cosine")
 CHECKPOINT = "checkpoint.pt"
 MODEL_ZIP = "model.zip"
 
@@ -63,6 +65,13 @@ class SFTConfig:
         through its tokens, so short budgets live or die by it: at 5e-4 a 45 s phase left the
         reconstruction no better than the mean colour (MSE 0.045); 3e-3 with 16 clips reached 0.015 in 75 s.
     :param lr, weight_decay, grad_clip: AdamW and gradient norm clipping.
+    :param lr_schedule: learning rate of the main phase over its budget: ``"constant"`` (``lr``
+        throughout) or ``"cosine"`` (from ``lr`` down to ``lr * lr_final_ratio`` at the end of the
+        phase, by whichever of its wall-clock or step budget runs out first). A constant rate let the
+        120-minute `small` curve fall from its 60-minute best; a rate that decays with the budget is
+        the standard remedy, and the schedule being a function of the run's own clock keeps ``--resume``
+        exact.
+    :param lr_final_ratio: the cosine schedule's last rate as a share of ``lr``, in [0, 1].
     :param wm_weight, act_weight: weights of L_wm and L_act in the main phase.
     :param decoder_latents: ``"gt"``, ``"predicted"`` or ``"both"`` (see module docstring).
     :param predicted_grad: L_act on predicted latents back-propagates into the world model.
@@ -89,6 +98,8 @@ class SFTConfig:
     tokenizer_batch_size: int = 16
     tokenizer_lr: float = 3e-3
     lr: float = 2e-3
+    lr_schedule: str = "constant"
+    lr_final_ratio: float = 0.1
     weight_decay: float = 0.01
     grad_clip: float = 1.0
     wm_weight: float = 1.0
@@ -117,6 +128,10 @@ class SFTConfig:
             raise ValueError(f"max_steps names unknown phases {sorted(unknown)}; valid: {PHASES}")
         if self.decoder_latents not in DECODER_LATENTS:
             raise ValueError(f"decoder_latents={self.decoder_latents!r} is not valid; choose one of {DECODER_LATENTS}")
+        if self.lr_schedule not in LR_SCHEDULES:
+            raise ValueError(f"lr_schedule={self.lr_schedule!r} is not valid; choose one of {LR_SCHEDULES}")
+        if not 0 <= self.lr_final_ratio <= 1:
+            raise ValueError(f"lr_final_ratio={self.lr_final_ratio} is out of range; valid: [0, 1]")
         for name in ("batch_size", "tokenizer_batch_size", "log_every"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name}={getattr(self, name)} must be >= 1")
@@ -143,6 +158,13 @@ class SFTConfig:
             return float("inf")
         used = sum(self.phase_seconds(p) for p in ("tokenizer", "teacher", "align"))
         return total - used
+
+    def main_lr(self, progress: float) -> float:
+        """Learning rate of the main phase after ``progress`` (0 to 1) of its budget."""
+        if self.lr_schedule == "constant":
+            return self.lr
+        progress = min(max(progress, 0.0), 1.0)
+        return self.lr * (self.lr_final_ratio + (1 - self.lr_final_ratio) * 0.5 * (1 + math.cos(math.pi * progress)))
 
 
 def build_model(env_config: dict, preset: str, model_overrides: dict | None = None, seed: int = 0):
@@ -271,6 +293,12 @@ class Trainer:
             return
         bar = tqdm(desc=phase, unit="step", initial=self.state["step"], total=max_steps, disable=not self.progress)
         while self.state["elapsed"] < budget and (max_steps is None or self.state["step"] < max_steps):
+            if phase == "main":
+                progress = self.state["elapsed"] / budget
+                if max_steps:
+                    progress = max(progress, self.state["step"] / max_steps)
+                for group in self._optimizer("main").param_groups:
+                    group["lr"] = self.config.main_lr(progress)
             t0 = time.perf_counter()
             scalars = step_fn()
             dt = time.perf_counter() - t0
@@ -286,6 +314,8 @@ class Trainer:
                 for key, value in scalars.items():
                     self.writer.add_scalar(f"{phase}/{key}", value, self.state["total_steps"])
                 self.writer.add_scalar(f"{phase}/samples_per_s", samples_per_step / dt, self.state["total_steps"])
+                self.writer.add_scalar(f"{phase}/lr", self._optimizer(phase).param_groups[0]["lr"],
+                                       self.state["total_steps"])
                 bar.set_postfix({k: f"{v:.3f}" for k, v in scalars.items()})
             bar.update(1)
             if on_step is not None:
