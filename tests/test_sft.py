@@ -110,8 +110,7 @@ def test_dagger_noise_executes_perturbed_actions_with_expert_labels(tmp_path):
 def test_mixed_instructions_phrase_each_episode_fixed_or_open_as_its_env_reset_does(tmp_path):
     collect_demonstrations("uavflow", tmp_path, 16, n_envs=4, progress=False, instructions="mixed", **ENV)
     data = DemoData(tmp_path)
-    spec = DemoData(tmp_path).manifest["spec"]
-    assert spec["instructions"] == "mixed"
+    assert data.manifest["spec"]["instructions"] == "mixed"
     styles = []
     core = SimulatorCore(EnvConfig.from_kwargs(suite="uavflow", **ENV), 1)
     for e, episode_id in enumerate(data.episode_ids):

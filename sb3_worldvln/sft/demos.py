@@ -50,7 +50,8 @@ class DemoSpec:
     :param seed: seed of the noise (per shard: ``seed`` and the shard index).
     :param instructions: ``"fixed"``, ``"open"``, ``"mixed"`` or a user file. ``"mixed"`` gives each
         episode the Fixed or an Open phrasing with equal odds (drawn from ``seed`` and the episode id):
-        a policy trained on Fixed phrasings alone reached a third of its Fixed SR on Open ones.
+        a policy trained on Fixed phrasings alone reached a third of its Fixed SR on Open ones; mixed
+        phrasings narrow that gap but learn slower in the same budget (README, stage 1).
     :param noise_prob: probability that a segment executes a perturbed action (DAgger-style states off
         the expert path; the label stays the oracle's action from the visited state).
     :param noise_scale: standard deviation of the Gaussian perturbation, normalised action units.

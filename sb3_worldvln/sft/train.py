@@ -67,10 +67,10 @@ class SFTConfig:
     :param lr, weight_decay, grad_clip: AdamW and gradient norm clipping.
     :param lr_schedule: learning rate of the main phase over its budget: ``"constant"`` (``lr``
         throughout) or ``"cosine"`` (from ``lr`` down to ``lr * lr_final_ratio`` at the end of the
-        phase, by whichever of its wall-clock or step budget runs out first). A constant rate let the
-        120-minute `small` curve fall from its 60-minute best; a rate that decays with the budget is
-        the standard remedy, and the schedule being a function of the run's own clock keeps ``--resume``
-        exact.
+        phase, by whichever of its wall-clock or step budget runs out first; a function of the run's own
+        clock, so ``--resume`` continues on it). Constant by default: in 60-minute `small` runs the
+        cosine rate halved UAVFlow SR, because it falls during the phase in which the text-only
+        classes are learned; it is meant for budgets past convergence.
     :param lr_final_ratio: the cosine schedule's last rate as a share of ``lr``, in [0, 1].
     :param wm_weight, act_weight: weights of L_wm and L_act in the main phase.
     :param decoder_latents: ``"gt"``, ``"predicted"`` or ``"both"`` (see module docstring).
