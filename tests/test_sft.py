@@ -390,6 +390,6 @@ def test_sft_cli_options_reach_the_run_and_bad_model_overrides_fail_before_demos
     config = json.loads((out / "history.json").read_text())["config"]
     assert config["model_overrides"] == {"dead_code_threshold": 0, "codebook": "per_scale"}
     assert config["lr_schedule"] == "cosine"
-    assert DemoData(out / "demos").manifest["spec"]["instructions"] == "mixed"
+    assert json.loads((out / "demos" / "manifest.json").read_text())["spec"]["instructions"] == "mixed"
     model = PPO.load(out / MODEL_ZIP, device="cpu")
     assert model.policy.config.codebook == "per_scale" and model.policy.config.dead_code_threshold == 0
