@@ -59,6 +59,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--lr-schedule", default=SFTConfig.lr_schedule, choices=LR_SCHEDULES,
                         help="main-phase learning rate over its budget (cosine: down to --lr-final-ratio x --lr)")
     parser.add_argument("--lr-final-ratio", type=float, default=SFTConfig.lr_final_ratio)
+    parser.add_argument("--wm-weight", type=float, default=SFTConfig.wm_weight,
+                        help="weight of L_wm (next-latent cross-entropy) in the main phase's loss")
+    parser.add_argument("--act-weight", type=float, default=SFTConfig.act_weight,
+                        help="weight of L_act (action cross-entropy) in the main phase's loss")
     parser.add_argument("--decoder-latents", default=SFTConfig.decoder_latents, choices=("gt", "predicted", "both"),
                         help="what the action decoder trains on: ground-truth or the world model's predicted latents")
     parser.add_argument("--no-predicted-grad", action="store_true",
@@ -98,6 +102,7 @@ def run(args: argparse.Namespace) -> int:
     config = SFTConfig(
         preset=args.preset, model_overrides=overrides, minutes=args.minutes, batch_size=args.batch_size, lr=args.lr,
         lr_schedule=args.lr_schedule, lr_final_ratio=args.lr_final_ratio,
+        wm_weight=args.wm_weight, act_weight=args.act_weight,
         decoder_latents=args.decoder_latents, predicted_grad=not args.no_predicted_grad, teacher=not args.no_teacher,
         eval_every_minutes=args.eval_every, eval_episodes=args.eval_episodes, final_eval_episodes=args.final_eval,
         checkpoint_minutes=args.checkpoint_minutes, snapshot_minutes=tuple(args.snapshot_minutes),

@@ -386,10 +386,12 @@ def test_sft_cli_options_reach_the_run_and_bad_model_overrides_fail_before_demos
         assert not (tmp_path / "bad").exists()  # refused before any demonstration was collected
     out = tmp_path / "run"
     overrides = ["--model", "dead_code_threshold=0", "--model", "codebook='per_scale'"]
-    assert main([*common, "--out", str(out), *overrides, "--lr-schedule", "cosine", "--instructions", "mixed"]) == 0
+    assert main([*common, "--out", str(out), *overrides, "--lr-schedule", "cosine", "--instructions", "mixed",
+                 "--wm-weight", "0.25", "--act-weight", "2"]) == 0
     config = json.loads((out / "history.json").read_text())["config"]
     assert config["model_overrides"] == {"dead_code_threshold": 0, "codebook": "per_scale"}
     assert config["lr_schedule"] == "cosine"
+    assert (config["wm_weight"], config["act_weight"]) == (0.25, 2.0)
     assert json.loads((out / "demos" / "manifest.json").read_text())["spec"]["instructions"] == "mixed"
     model = PPO.load(out / MODEL_ZIP, device="cpu")
     assert model.policy.config.codebook == "per_scale" and model.policy.config.dead_code_threshold == 0
