@@ -72,6 +72,18 @@ class SegmentEvaluation:
     entropy: torch.Tensor
 
 
+def value_hidden_sizes(net_arch: list[int] | dict[str, list[int]] | None) -> list[int] | None:
+    """The value head's hidden sizes from an SB3-style ``net_arch`` (``None``: the config's default)."""
+    if net_arch is None:
+        return None
+    sizes = net_arch.get("vf", []) if isinstance(net_arch, dict) else net_arch
+    if not isinstance(sizes, (list, tuple)) or not all(
+            isinstance(n, int) and not isinstance(n, bool) and n > 0 for n in sizes):
+        raise ValueError(f"net_arch={net_arch!r} is not valid; expected a list of positive ints (the value "
+                         "head's hidden sizes) or a dict with such a list under 'vf'")
+    return list(sizes)
+
+
 class WorldVLNPolicy(ActorCriticPolicy):
     """WorldVLN world-action policy for Dict observations and Box(-1, 1, (K, A)) actions.
 
@@ -89,6 +101,11 @@ class WorldVLNPolicy(ActorCriticPolicy):
     :param log_std_init: initial log standard deviation of the Gaussian head (``action_head="gaussian"``).
     :param optimizer_class, optimizer_kwargs: as in SB3 (only trainable parameters are optimised).
     :param use_sde: passed by SB3 algorithms; must be False (gSDE is not supported).
+    :param net_arch: hidden sizes of the value head, as SB3 spells them: a list of ints, or a dict whose
+        ``vf`` entry is that list. The action comes from the action decoder, which the config sizes, so
+        a ``pi`` entry has nothing to size and is not used. Default: one layer of ``value_hidden``.
+        rl_zoo3's PPO and A2C ``-optimize`` samplers search over it.
+    :param activation_fn: the value head's activation (default GELU).
     :param config_overrides: any :class:`~sb3_worldvln.model.config.WorldVLNConfig` field.
     """
 
@@ -105,10 +122,13 @@ class WorldVLNPolicy(ActorCriticPolicy):
         optimizer_class: type[torch.optim.Optimizer] = torch.optim.Adam,
         optimizer_kwargs: dict[str, Any] | None = None,
         use_sde: bool = False,
+        net_arch: list[int] | dict[str, list[int]] | None = None,
+        activation_fn: type[nn.Module] = nn.GELU,
         **config_overrides: Any,
     ) -> None:
         if use_sde:
             raise ValueError("WorldVLNPolicy does not support gSDE (use_sde=True)")
+        self.value_net_arch = value_hidden_sizes(net_arch)
         self.config = config_for_spaces(observation_space, action_space, preset, **config_overrides)
         if latent_sampling and self.config.direct_mapping:
             raise ValueError("latent_sampling=True needs predicted latents; direct_mapping=True predicts none")
@@ -122,6 +142,7 @@ class WorldVLNPolicy(ActorCriticPolicy):
             action_space,
             lr_schedule,
             net_arch=[],
+            activation_fn=activation_fn,
             ortho_init=False,  # orthogonal init is tuned for MLPs, not the transformers here
             log_std_init=log_std_init,
             features_extractor_class=WorldVLNExtractor,
@@ -139,9 +160,12 @@ class WorldVLNPolicy(ActorCriticPolicy):
         self.action_dist = self._new_action_dist()
         if config.action_head == "gaussian":
             self.log_std = nn.Parameter(torch.full((n_values,), float(self.log_std_init)))
-        self.value_net = nn.Sequential(
-            nn.Linear(config.wm_width, config.value_hidden), nn.GELU(), nn.Linear(config.value_hidden, 1)
-        )
+        layers: list[nn.Module] = []
+        width = config.wm_width
+        for hidden in [config.value_hidden] if self.value_net_arch is None else self.value_net_arch:
+            layers += [nn.Linear(width, hidden), self.activation_fn()]
+            width = hidden
+        self.value_net = nn.Sequential(*layers, nn.Linear(width, 1))
         trainable = [p for p in self.parameters() if p.requires_grad]
         self.optimizer = self.optimizer_class(trainable, lr=lr_schedule(1), **self.optimizer_kwargs)
 
@@ -163,6 +187,8 @@ class WorldVLNPolicy(ActorCriticPolicy):
             log_std_init=self.log_std_init,
             optimizer_class=self.optimizer_class,
             optimizer_kwargs=self.optimizer_kwargs,
+            net_arch=self.value_net_arch,
+            activation_fn=self.activation_fn,
             **self.resolved_kwargs(),
         )
 

@@ -6,6 +6,7 @@ from gymnasium import spaces
 from stable_baselines3 import PPO
 from stable_baselines3.common.env_checker import check_env
 from stable_baselines3.common.env_util import make_vec_env
+from torch import nn
 
 from sb3_worldvln.distributions import BinnedCategoricalDistribution
 from sb3_worldvln.model.action_decoder import bin_centers
@@ -252,3 +253,27 @@ def test_ppo_trains_and_save_load_predicts_identically(tmp_path):
     model.policy.save(tmp_path / "policy.pt")
     alone = WorldVLNPolicy.load(tmp_path / "policy.pt")
     np.testing.assert_allclose(alone.predict(obs, deterministic=True)[0], a1, atol=1e-6)
+
+
+def test_net_arch_and_activation_size_the_value_head_and_survive_save_load(tmp_path):
+    # What rl_zoo3's PPO / A2C -optimize samplers put into policy_kwargs: pi is not used, vf sizes the head.
+    env = make_vec_env(FakeWorldVLNEnv, n_envs=2, seed=0)
+    model = PPO(WorldVLNPolicy, env, n_steps=4, batch_size=8, n_epochs=1, seed=0,
+                policy_kwargs={"preset": "tiny", "net_arch": {"pi": [64], "vf": [24, 12]}, "activation_fn": nn.Tanh})
+    head = model.policy.value_net
+    assert [m.out_features for m in head if isinstance(m, nn.Linear)] == [24, 12, 1]
+    assert sum(isinstance(m, nn.Tanh) for m in head) == 2
+    model.learn(8)
+    model.save(tmp_path / "m.zip")
+    loaded = PPO.load(tmp_path / "m.zip", env=env).policy
+    assert [m.out_features for m in loaded.value_net if isinstance(m, nn.Linear)] == [24, 12, 1]
+    obs = {k: torch.as_tensor(v).float() for k, v in env.reset().items()}
+    torch.testing.assert_close(loaded.predict_values(obs), model.policy.predict_values(obs))
+    # A list sizes it the same way; an empty list leaves a linear head; the default is one value_hidden layer.
+    assert [m.out_features for m in _policy(net_arch=[16]).value_net if isinstance(m, nn.Linear)] == [16, 1]
+    assert [m.out_features for m in _policy(net_arch=[]).value_net if isinstance(m, nn.Linear)] == [1]
+    default = _policy()
+    assert [m.out_features for m in default.value_net if isinstance(m, nn.Linear)] == [default.config.value_hidden, 1]
+    for bad in ([0], {"vf": [8.5]}, "small"):
+        with pytest.raises(ValueError, match="net_arch=.* is not valid"):
+            _policy(net_arch=bad)

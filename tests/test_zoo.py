@@ -3,6 +3,7 @@
 import inspect
 from pathlib import Path
 
+import gymnasium as gym
 import pytest
 import torch
 import yaml
@@ -46,6 +47,25 @@ def test_register_adds_grpo_to_rl_zoo3():
     params = zoo.sample_grpo_params(trial, n_actions=8, n_envs=4, additional_args={})
     assert params["batch_size"] == 16 and "batch_size_pow" not in params
     assert set(params) <= set(inspect.signature(GRPO).parameters)
+
+
+@pytest.mark.parametrize("net_arch", ["tiny", "medium"])
+def test_rl_zoo3_ppo_sampler_params_build_the_worldvln_policy(net_arch):
+    # Under -optimize rl_zoo3 replaces the config's policy_kwargs with the sampler's (net_arch and
+    # activation_fn), so the trial's policy is built from exactly these.
+    optuna = pytest.importorskip("optuna")
+    trial = optuna.trial.FixedTrial({"batch_size_pow": 3, "n_steps_pow": 5, "one_minus_gamma": 0.01,
+                                     "one_minus_gae_lambda": 0.05, "learning_rate": 1e-4, "ent_coef": 1e-3,
+                                     "clip_range": 0.2, "n_epochs": 1, "max_grad_norm": 0.5,
+                                     "net_arch": net_arch, "activation_fn": "relu"})
+    params = hyperparams_opt.sample_ppo_params(trial, n_actions=32, n_envs=1, additional_args={})
+    zoo.register()
+    env = gym.make("worldvln/UAVFlow-v0", height=32, width=32, context_frames=4, segment_len=4)
+    model = PPO(get_class_by_name("sb3_worldvln.policy.WorldVLNPolicy"), env, seed=0, **params)
+    vf = params["policy_kwargs"]["net_arch"]["vf"]
+    head = model.policy.value_net
+    assert [m.out_features for m in head if isinstance(m, torch.nn.Linear)] == [*vf, 1]
+    assert sum(isinstance(m, torch.nn.ReLU) for m in head) == len(vf)
 
 
 @pytest.mark.parametrize("name,algo", [("grpo.yml", GRPO), ("ppo.yml", PPO), ("ppo_mlp.yml", PPO)])
