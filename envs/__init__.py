@@ -6,7 +6,7 @@ imported until an env is made). This package never imports the model: environmen
 
 import gymnasium as gym
 
-from sb3_worldvln.envs.config import EnvConfig
+from sb3_worldvln.envs.config import EnvConfig, InterfaceConfig
 from sb3_worldvln.envs.highway import HIGHWAY_IDS, register_highway_envs
 
 # env id -> constructor kwargs of AerialVLNEnv / AerialVLNVecEnv
@@ -26,4 +26,4 @@ def register_envs() -> None:
 register_envs()
 register_highway_envs()
 
-__all__ = ["AERIAL_VLN_IDS", "HIGHWAY_IDS", "EnvConfig", "register_envs"]
+__all__ = ["AERIAL_VLN_IDS", "HIGHWAY_IDS", "EnvConfig", "InterfaceConfig", "register_envs"]

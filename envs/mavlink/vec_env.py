@@ -44,6 +44,7 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices
 
+from sb3_worldvln.envs.config import InterfaceConfig
 from sb3_worldvln.envs.mavlink.camera import CameraError, OpenCVCamera
 from sb3_worldvln.envs.mavlink.flight_log import FlightLog
 from sb3_worldvln.envs.mavlink.geometry import (
@@ -71,13 +72,12 @@ class VehicleParked(RuntimeError):
 
 
 @dataclass
-class MAVLinkEnvConfig:
-    """Settings of a :class:`MAVLinkVecEnv` (observation sizes must match the policy's training env).
+class MAVLinkEnvConfig(InterfaceConfig):
+    """Settings of a :class:`MAVLinkVecEnv`: the fields of
+    :class:`~sb3_worldvln.envs.config.InterfaceConfig` (keyword-only; they must match the policy's
+    training env) and these.
 
     :param connect: one URI per vehicle (see :mod:`.transport`).
-    :param height, width, segment_len, context_frames, max_segments, step_m, step_yaw_deg,
-        instruction_len, vocab_size, stop_translation_m, stop_yaw_deg: as in
-        :class:`~sb3_worldvln.envs.config.EnvConfig`.
     :param instruction: the instruction used until :meth:`MAVLinkVecEnv.set_instruction`.
     :param waypoint_tolerance_m, waypoint_tolerance_deg: a waypoint is reached within these.
     :param waypoint_timeout_s: extra time past the nominal flight time before moving on, seconds.
@@ -89,17 +89,6 @@ class MAVLinkEnvConfig:
     """
 
     connect: Sequence[str] = ("udpin://127.0.0.1:14540",)
-    height: int = 64
-    width: int = 64
-    segment_len: int = 8
-    context_frames: int = 8
-    max_segments: int = 20
-    step_m: float = 0.5
-    step_yaw_deg: float = 15.0
-    instruction_len: int = 48
-    vocab_size: int = 4096
-    stop_translation_m: float = 0.03
-    stop_yaw_deg: float = 1.0
     instruction: str = ""
     waypoint_tolerance_m: float = 0.3
     waypoint_tolerance_deg: float = 10.0
@@ -115,14 +104,8 @@ class MAVLinkEnvConfig:
             self.connect = (self.connect,)
         if not 1 <= len(self.connect) <= 64:
             raise ValueError(f"connect has {len(self.connect)} URIs; valid: 1 to 64")
-        for name, lo, hi in (("height", 16, 512), ("width", 16, 512), ("segment_len", 1, 64),
-                             ("context_frames", 1, 64), ("max_segments", 1, 10_000),
-                             ("instruction_len", 4, 1024), ("vocab_size", 64, 1 << 24)):
-            v = getattr(self, name)
-            if not lo <= v <= hi:
-                raise ValueError(f"{name}={v!r} is out of range; valid: {lo} to {hi}")
-        for name in ("step_m", "step_yaw_deg", "stop_translation_m", "stop_yaw_deg", "waypoint_tolerance_m",
-                     "waypoint_tolerance_deg", "waypoint_timeout_s", "takeoff_altitude_m"):
+        super().__post_init__()
+        for name in ("waypoint_tolerance_m", "waypoint_tolerance_deg", "waypoint_timeout_s", "takeoff_altitude_m"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name}={getattr(self, name)!r} must be > 0")
         if isinstance(self.safety, dict):

@@ -220,6 +220,24 @@ def test_spaces_equal_the_simulators_so_sim_trained_policies_load(make_sim, tmp_
         env.close()
 
 
+def test_interface_fields_are_the_simulators_defaults_and_checks():
+    from dataclasses import fields
+
+    from sb3_worldvln.envs.config import EnvConfig, InterfaceConfig
+
+    names = [f.name for f in fields(InterfaceConfig)]
+    sim, vehicle = EnvConfig(), MAVLinkEnvConfig()
+    assert {n: getattr(vehicle, n) for n in names} == {n: getattr(sim, n) for n in names}
+    assert vehicle.num_frames == sim.num_frames == 1 + sim.context_frames
+    for bad, match in (({"height": 8}, "height=8 is out of range; valid: 16 to 512"),
+                       ({"step_yaw_deg": 0.0}, "step_yaw_deg=0.0 must be > 0")):
+        for config in (EnvConfig, MAVLinkEnvConfig):
+            with pytest.raises(ValueError, match=match):
+                config(**bad)
+    with pytest.raises(ValueError, match="waypoint_timeout_s=0"):
+        MAVLinkEnvConfig(waypoint_timeout_s=0)
+
+
 def test_trained_policy_flies_a_closed_loop_episode(make_sim, tmp_path):
     """A (tiny) policy trained in the simulator -> MAVLinkVecEnv -> UDP -> simulated vehicle -> simulated
     camera (the real ray caster) -> the policy again, until the episode ends; nothing leaves the fence."""
