@@ -26,6 +26,7 @@ import numpy as np
 
 from sb3_worldvln import evaluation as ev
 from sb3_worldvln.checkpoints import load_model
+from sb3_worldvln.distributions import DETERMINISTIC_MODES
 from sb3_worldvln.io import atomic_write_text
 
 SUITES = ("uavflow", "indoor")
@@ -48,6 +49,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="first N episodes of the split in class-balanced order (default: all)")
     parser.add_argument("--seeds", type=int, nargs="+", default=[0], help="seeds (default: 0)")
     parser.add_argument("--stochastic", action="store_true", help="sample the model's actions (default: mode)")
+    parser.add_argument("--deterministic-mode", default=None, choices=DETERMINISTIC_MODES,
+                        help="a WorldVLN model's deterministic action: the expected or the most likely bin "
+                             "centre (default: the model's own, expected unless it was built otherwise)")
     parser.add_argument("--n-envs", type=int, default=16, help="episodes simulated side by side (default: 16)")
     parser.add_argument("--device", default="cpu", help="torch device of the model (default: cpu)")
     parser.add_argument("--json", default=None, metavar="OUT", help="write the results as JSON")
@@ -63,6 +67,8 @@ def run(args: argparse.Namespace) -> int:
         _check_args(args)
         model = None if args.model in ev.BASELINES else load_model(args.model, args.device)
         env_config = _env_config(args, model)
+        if args.deterministic_mode is not None:
+            _set_deterministic_mode(model, args.deterministic_mode)
     except (ValueError, FileNotFoundError) as err:
         print(f"sb3-worldvln eval: error: {err}")
         return 2
@@ -75,7 +81,8 @@ def run(args: argparse.Namespace) -> int:
                              **env_config)
         results.append(result.summary())
     report = combine(results, name, args.seeds)
-    report.update(model=args.model, stochastic=bool(args.stochastic), env_config=env_config)
+    mode = None if model is None else getattr(model.policy, "deterministic_mode", None)
+    report.update(model=args.model, stochastic=bool(args.stochastic), env_config=env_config, deterministic_mode=mode)
     text = format_report(report)
     print("\n" + text)
     if args.json:
@@ -133,6 +140,14 @@ def _env_config(args: argparse.Namespace, model) -> dict[str, int]:
             flag = "--" + key.replace("_", "-")
             raise ValueError(f"{flag} {value} contradicts the model, trained with {key}={derived[key]}")
     return {**given, **derived}
+
+
+def _set_deterministic_mode(model, mode: str) -> None:
+    setter = getattr(getattr(model, "policy", None), "set_deterministic_mode", None)
+    if setter is None:
+        what = "a baseline" if model is None else type(model.policy).__name__
+        raise ValueError(f"--deterministic-mode {mode} needs a WorldVLN model; --model is {what}")
+    setter(mode)
 
 
 def _policy(args: argparse.Namespace, model, seed: int) -> ev.Policy:

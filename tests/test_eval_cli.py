@@ -94,6 +94,16 @@ def test_saved_model_is_evaluated_in_its_own_env_config(tmp_path, saved_models, 
     assert report["per_seed"][0]["ne"] == pytest.approx(report["per_seed"][1]["ne"]) and report["std"]["ne"] == 0
 
 
+def test_deterministic_mode_reaches_the_policy(tmp_path, saved_models, capsys):
+    rc, report = _eval(tmp_path, "--model", saved_models["ppo"], "--split", "val", "--episodes", "2",
+                       "--n-envs", "2", "--deterministic-mode", "argmax")
+    assert rc == 0 and report["deterministic_mode"] == "argmax"
+    rc, report = _eval(tmp_path, "--model", saved_models["ppo"], "--split", "val", "--episodes", "2", "--n-envs", "2")
+    assert rc == 0 and report["deterministic_mode"] == "expected"
+    assert main(["eval", "--model", "hover", "--deterministic-mode", "argmax"]) == 2
+    assert "needs a WorldVLN model; --model is a baseline" in capsys.readouterr().out
+
+
 def test_errors_name_the_bad_argument(tmp_path, saved_models, capsys):
     assert main(["eval", "--model", "hover", "--suite", "mars"]) == 2
     assert "--suite 'mars'" in capsys.readouterr().out

@@ -277,3 +277,18 @@ def test_net_arch_and_activation_size_the_value_head_and_survive_save_load(tmp_p
     for bad in ([0], {"vf": [8.5]}, "small"):
         with pytest.raises(ValueError, match="net_arch=.* is not valid"):
             _policy(net_arch=bad)
+
+
+def test_set_deterministic_mode_switches_expected_and_argmax_bin_centres():
+    policy = _policy()
+    obs = {k: v.numpy() for k, v in _obs_batch().items()}
+    expected, _ = policy.predict(obs, deterministic=True)
+    policy.set_deterministic_mode("argmax")
+    argmax, _ = policy.predict(obs, deterministic=True)
+    centres = bin_centers(policy.config.n_bins, torch.device("cpu")).numpy()
+    on_centre = lambda a: np.isclose(a[..., None], centres, atol=1e-6).any(-1)  # noqa: E731
+    assert on_centre(argmax).all() and not on_centre(expected).all()
+    policy.set_deterministic_mode("expected")
+    np.testing.assert_allclose(policy.predict(obs, deterministic=True)[0], expected, atol=1e-6)
+    with pytest.raises(ValueError, match="deterministic_mode='mode' is not valid"):
+        policy.set_deterministic_mode("mode")
