@@ -11,6 +11,12 @@ from sb3_worldvln.model.action_decoder import bin_centers, expected_action, valu
 DETERMINISTIC_MODES = ("expected", "argmax")
 
 
+def check_deterministic_mode(mode: str) -> None:
+    """Raise ``ValueError`` naming ``mode`` unless it is one of :data:`DETERMINISTIC_MODES`."""
+    if mode not in DETERMINISTIC_MODES:
+        raise ValueError(f"deterministic_mode={mode!r} is not valid; choose one of {DETERMINISTIC_MODES}")
+
+
 class BinnedCategoricalDistribution(Distribution):
     """Independent categorical distributions over ``n_bins`` equal bins of [-1, 1], one per action value.
 
@@ -35,8 +41,7 @@ class BinnedCategoricalDistribution(Distribution):
 
     def __init__(self, action_dim: int, n_bins: int = 21, deterministic_mode: str = "expected") -> None:
         super().__init__()
-        if deterministic_mode not in DETERMINISTIC_MODES:
-            raise ValueError(f"deterministic_mode={deterministic_mode!r} is not valid; choose {DETERMINISTIC_MODES}")
+        check_deterministic_mode(deterministic_mode)
         if n_bins < 2:
             raise ValueError(f"n_bins={n_bins} must be >= 2")
         self.action_dim = action_dim

@@ -32,7 +32,7 @@ from stable_baselines3.common.preprocessing import preprocess_obs
 from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
 from torch import nn
 
-from sb3_worldvln.distributions import DETERMINISTIC_MODES, BinnedCategoricalDistribution
+from sb3_worldvln.distributions import BinnedCategoricalDistribution, check_deterministic_mode
 from sb3_worldvln.features import ObservationContext, WorldVLNExtractor, config_for_spaces
 from sb3_worldvln.model.action_decoder import ActionDecoder
 from sb3_worldvln.model.world_model import ClipPrediction
@@ -173,8 +173,7 @@ class WorldVLNPolicy(ActorCriticPolicy):
         """What ``predict(deterministic=True)`` returns from the binned head from now on: the expected
         (``"expected"``) or the most likely (``"argmax"``) bin centre of each action value. The Gaussian
         head's deterministic action is its mean either way."""
-        if mode not in DETERMINISTIC_MODES:
-            raise ValueError(f"deterministic_mode={mode!r} is not valid; choose one of {DETERMINISTIC_MODES}")
+        check_deterministic_mode(mode)
         self.deterministic_mode = mode
         if isinstance(self.action_dist, BinnedCategoricalDistribution):
             self.action_dist.deterministic_mode = mode
