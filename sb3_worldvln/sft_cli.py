@@ -44,7 +44,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--episodes", type=int, default=2000, help="oracle demonstration episodes (train split)")
     parser.add_argument("--n-envs", type=int, default=32, help="episodes simulated side by side while collecting")
     parser.add_argument("--noise-prob", type=float, default=0.0,
-                        help="DAgger-style: share of segments executing a perturbed action (labels stay expert)")
+                        help="DAgger-style: share of segments executing a perturbed action; those are history "
+                             "only, the oracle's way back after them is what the policy learns from")
+    parser.add_argument("--noise-scale", type=float, default=0.5,
+                        help="standard deviation of the perturbation, normalised action units (default: %(default)s)")
     parser.add_argument("--instructions", default="fixed", metavar="{fixed,open,mixed,FILE}",
                         help="phrasing of the demonstrations' instructions: mixed = Fixed or Open per episode, "
                              "or a file of user templates (default: %(default)s)")
@@ -96,8 +99,8 @@ def run(args: argparse.Namespace) -> int:
         raise SystemExit(f"sb3-worldvln sft: error: --model: {error}") from None
     demos = args.demos or os.path.join(args.out, "demos")
     manifest = collect_demonstrations(args.suite, demos, args.episodes, seed=args.seed, n_envs=args.n_envs,
-                                      noise_prob=args.noise_prob, instructions=args.instructions,
-                                      height=args.height, width=args.width)
+                                      noise_prob=args.noise_prob, noise_scale=args.noise_scale,
+                                      instructions=args.instructions, height=args.height, width=args.width)
     print(f"[sft] demonstrations: {manifest['episodes']} episodes, {manifest['samples']} segments in {demos}")
     config = SFTConfig(
         preset=args.preset, model_overrides=overrides, minutes=args.minutes, batch_size=args.batch_size, lr=args.lr,

@@ -98,13 +98,40 @@ def test_resume_skips_finished_shards_and_rejects_other_arguments(demos, tmp_pat
 
 def test_dagger_noise_executes_perturbed_actions_with_expert_labels(tmp_path):
     collect_demonstrations("uavflow", tmp_path, 2, n_envs=2, progress=False, noise_prob=1.0, **ENV)
-    data = DemoData(tmp_path)
-    assert not np.allclose(data.action, data.expert_action)
+    with pytest.raises(ValueError, match="every segment executed a perturbed action"):
+        DemoData(tmp_path)
+    manifest = json.loads((tmp_path / "manifest.json").read_text())
+    with np.load(tmp_path / manifest["shards"][0]["file"]) as shard:
+        action, expert_action = shard["action"], shard["expert_action"]
+        episode = shard["sample_episode"]
+    assert not np.allclose(action, expert_action)
     core = SimulatorCore(EnvConfig.from_kwargs(suite="uavflow", **ENV), 1)
     infos = core.reset_slots([0], [np.random.default_rng(0)], [{"episode_id": 0}])
-    for i in np.flatnonzero(data.sample_episode == 0):
-        np.testing.assert_allclose(data.expert_action[i], infos[0]["expert_action"])
-        _, _, _, infos = core.step(core.check_actions(data.action[i][None]))
+    for i in np.flatnonzero(episode == 0):
+        np.testing.assert_allclose(expert_action[i], infos[0]["expert_action"])
+        _, _, _, infos = core.step(core.check_actions(action[i][None]))
+
+
+def test_perturbed_segments_are_history_only(tmp_path):
+    collect_demonstrations("uavflow", tmp_path / "d", 12, n_envs=4, progress=False, noise_prob=0.4, **ENV)
+    data = DemoData(tmp_path / "d")
+    assert 0 < data.perturbed.sum() < len(data)
+    np.testing.assert_array_equal(data.perturbed, np.any(data.action != data.expert_action, axis=(1, 2)))
+    trainer = Trainer(data, tmp_path / "run", _config(max_steps=dict(tokenizer=1, main=0)), progress=False)
+    trainer.run()
+    trainer.cache = None  # what a resumed run does: the flags come back with the loaded cache
+    trainer._ensure_cache()
+    drawn = np.concatenate([trainer._sample() for _ in range(50)])
+    assert not data.perturbed[drawn].any()
+    assert set(drawn) == set(data.labelled)  # 400 draws of fewer than 100 labelled samples
+    # K = 8 frames of context: one history clip (the previous segment's frames), then the target clip.
+    index = data.labelled
+    scored = trainer._scored_clips(index).numpy()
+    previous = np.where(data.segment[index] > 0, data.perturbed[np.maximum(index - 1, 0)], False)
+    np.testing.assert_array_equal(scored, np.stack([~previous, np.ones(len(index), bool)], 1))
+    assert not scored[:, 0].all()
+    losses = trainer.main_losses(index[:8])
+    assert torch.isfinite(losses["wm"]) and losses["wm"] > 0
 
 
 def test_mixed_instructions_phrase_each_episode_fixed_or_open_as_its_env_reset_does(tmp_path):
@@ -387,11 +414,12 @@ def test_sft_cli_options_reach_the_run_and_bad_model_overrides_fail_before_demos
     out = tmp_path / "run"
     overrides = ["--model", "dead_code_threshold=0", "--model", "codebook='per_scale'"]
     assert main([*common, "--out", str(out), *overrides, "--lr-schedule", "cosine", "--instructions", "mixed",
-                 "--wm-weight", "0.25", "--act-weight", "2"]) == 0
+                 "--wm-weight", "0.25", "--act-weight", "2", "--noise-prob", "0.5", "--noise-scale", "0.3"]) == 0
     config = json.loads((out / "history.json").read_text())["config"]
     assert config["model_overrides"] == {"dead_code_threshold": 0, "codebook": "per_scale"}
     assert config["lr_schedule"] == "cosine"
     assert (config["wm_weight"], config["act_weight"]) == (0.25, 2.0)
-    assert json.loads((out / "demos" / "manifest.json").read_text())["spec"]["instructions"] == "mixed"
+    spec = json.loads((out / "demos" / "manifest.json").read_text())["spec"]
+    assert (spec["instructions"], spec["noise_prob"], spec["noise_scale"]) == ("mixed", 0.5, 0.3)
     model = PPO.load(out / MODEL_ZIP, device="cpu")
     assert model.policy.config.codebook == "per_scale" and model.policy.config.dead_code_threshold == 0

@@ -388,11 +388,28 @@ class WorldModel(nn.Module):
         return ClipPrediction(last_latent.expand(-1, t, -1, -1, -1), tokens, None, [], cache.features)
 
 
-def token_loss(logits: list[list[torch.Tensor]], clips: list[list[torch.Tensor]]) -> torch.Tensor:
-    """L_wm from teacher-forced ``logits`` (per clip 1.., per scale) and the ground-truth ``clips``."""
-    flat_logits = torch.cat([lg.reshape(-1, lg.shape[-1]) for clip in logits for lg in clip])
-    targets = torch.cat([ids.reshape(-1) for clip in clips[1:] for ids in clip])
-    return F.cross_entropy(flat_logits, targets)
+def token_loss(logits: list[list[torch.Tensor]], clips: list[list[torch.Tensor]],
+               scored: torch.Tensor | None = None) -> torch.Tensor:
+    """L_wm from teacher-forced ``logits`` (per clip 1.., per scale, (B, t, rows, cols, V)) and the
+    ground-truth ``clips``: the mean cross-entropy over the scored tokens.
+
+    :param scored: optional (B, n_clips - 1) bool, which predicted clips of which sample count (all by
+        default). Clips left out still condition the later ones; only their own tokens are not targets.
+    """
+    if scored is None:
+        flat_logits = torch.cat([lg.reshape(-1, lg.shape[-1]) for clip in logits for lg in clip])
+        targets = torch.cat([ids.reshape(-1) for clip in clips[1:] for ids in clip])
+        return F.cross_entropy(flat_logits, targets)
+    total = logits[0][0].new_zeros(())
+    count = logits[0][0].new_zeros(())
+    for c, (clip_logits, clip_ids) in enumerate(zip(logits, clips[1:])):
+        weight = scored[:, c].to(total.dtype)
+        for lg, ids in zip(clip_logits, clip_ids):
+            per_token = F.cross_entropy(lg.reshape(-1, lg.shape[-1]), ids.reshape(-1), reduction="none")
+            per_sample = per_token.view(ids.shape[0], -1)
+            total = total + (per_sample.sum(1) * weight).sum()
+            count = count + per_sample.shape[1] * weight.sum()
+    return total / count.clamp(min=1.0)
 
 
 def sampling_log_probs(logits: torch.Tensor, temperature: float, top_k: int) -> torch.Tensor:

@@ -24,7 +24,12 @@ class DemoData:
     :param path: folder written by :func:`~sb3_worldvln.sft.demos.collect_demonstrations`.
     Attributes: ``frames`` (F, H, W, 3) uint8, ``video_start`` / ``video_len`` (E,), ``episode_ids``
     (E,), ``categories`` (E,), and per sample ``sample_episode``, ``segment``, ``instruction``,
-    ``state``, ``expert_action`` (see the demos module).
+    ``state``, ``expert_action``, ``action`` (see the demos module); ``perturbed`` (N,) bool, the
+    samples whose executed segment was a perturbed one, and ``labelled``, the indices of the others.
+
+    A perturbed segment's frames show the noise while its label is the oracle's action, so it is no
+    training sample: it only takes the agent off the expert path, and the samples after it (the
+    oracle's way back, executed as labelled) are what the policy learns from.
     """
 
     def __init__(self, path: str | os.PathLike) -> None:
@@ -49,6 +54,12 @@ class DemoData:
         for key, value in parts.items():
             setattr(self, key, np.concatenate(value))
         self.video_len = np.diff(np.append(self.video_start, len(self.frames)))
+        self.perturbed = np.any(self.action != self.expert_action, axis=(1, 2))
+        self.labelled = np.flatnonzero(~self.perturbed)
+        if not len(self.labelled):
+            raise ValueError(f"{path}: every segment executed a perturbed action (noise_prob="
+                             f"{self.manifest['spec'].get('noise_prob')}), so no sample has its own label; "
+                             "collect with noise_prob < 1")
 
     def __len__(self) -> int:
         return len(self.segment)
@@ -112,6 +123,13 @@ class TokenCache:
         with np.load(path) as d:
             n_scales = sum(k.startswith("scale_") for k in d.files)
             return cls([d[f"scale_{s}"] for s in range(n_scales)], d["latent_start"], d["sample_latents"])
+
+    def perturbed_rows(self, data: DemoData, k_lat: int) -> torch.Tensor:
+        """(N_lat,) bool: which latent frames a perturbed segment rendered. A sample's last ``k_lat``
+        rows are its own segment's; the first frame (and the padding that repeats it) never is."""
+        rows = torch.zeros(len(self.tokens[0]), dtype=torch.bool)
+        rows[self.sample_latents[torch.from_numpy(data.perturbed), -k_lat:].reshape(-1)] = True
+        return rows
 
     def batch(self, index: np.ndarray) -> list[torch.Tensor]:
         """Per scale (B, T_lat, rows, cols) int64 tokens of samples ``index``."""

@@ -53,7 +53,8 @@ class DemoSpec:
         a policy trained on Fixed phrasings alone reached a third of its Fixed SR on Open ones; mixed
         phrasings narrow that gap but learn slower in the same budget (README, stage 1).
     :param noise_prob: probability that a segment executes a perturbed action (DAgger-style states off
-        the expert path; the label stays the oracle's action from the visited state).
+        the expert path). Training keeps such a segment as history only (see
+        :class:`~sb3_worldvln.sft.data.DemoData`); the oracle's labelled segments after it show the way back.
     :param noise_scale: standard deviation of the Gaussian perturbation, normalised action units.
     :param env_config: :class:`EnvConfig` fields (frame size, K, ...), suite excluded.
     """

@@ -16,6 +16,9 @@ Phases, each with a wall-clock budget (a share of ``minutes``) and optionally a 
    ``"expected"`` mode from the cached context), or both losses averaged (``"both"``).
    ``predicted_grad`` lets L_act on the predicted latent train the world model and text encoder too.
 
+Demonstrations collected with DAgger-style noise hold perturbed segments: phases 3 and 4 draw only the
+labelled samples, and L_wm skips the clips a perturbed segment rendered (they stay in the context).
+
 The trained modules live in an SB3 ``PPO(WorldVLNPolicy, ...)`` model from the start, so the result
 is a zip that ``PPO.load``, ``GRPO.load`` and ``GRPO(...).set_parameters`` read. Checkpoints
 (``checkpoint.pt``: phase, step, elapsed time, weights, optimizer states) are written atomically every
@@ -207,6 +210,7 @@ class Trainer:
                       "train_seconds": 0.0, "history": [], "phase_stats": {}}
         self.optimizers: dict[str, torch.optim.Optimizer] = {}
         self.cache: TokenCache | None = None
+        self.perturbed_rows: torch.Tensor | None = None  # (N_lat,) bool, set with the cache
         self.writer = None
         self.k_lat = self.mconfig.clip_latent_frames
 
@@ -331,15 +335,20 @@ class Trainer:
         nn.utils.clip_grad_norm_(list(params), self.config.grad_clip)
         opt.step()
 
-    def _sample(self, n: int | None = None) -> np.ndarray:
-        return self.rng.integers(0, len(self.data), n or self.config.batch_size)
+    def _sample(self, n: int | None = None, labelled: bool = True) -> np.ndarray:
+        """Random sample indices: of labelled samples (the default; see :class:`DemoData`), or of all
+        (the tokenizer learns to encode every frame, perturbed ones included)."""
+        n = n or self.config.batch_size
+        if not labelled:
+            return self.rng.integers(0, len(self.data), n)
+        return self.data.labelled[self.rng.integers(0, len(self.data.labelled), n)]
 
     # ---------------------------------------------------------------------------------- phases
     def _phase_tokenizer(self) -> None:
         self.tokenizer.requires_grad_(True)
         try:
-            self._loop("tokenizer", lambda: self.tokenizer_step(self._sample(self.config.tokenizer_batch_size)),
-                       self.config.tokenizer_batch_size)
+            batch = self.config.tokenizer_batch_size
+            self._loop("tokenizer", lambda: self.tokenizer_step(self._sample(batch, labelled=False)), batch)
         finally:
             self.tokenizer.requires_grad_(False)  # frozen from here on, as the paper freezes its VAE
 
@@ -349,15 +358,27 @@ class Trainer:
     def _phase_cache(self) -> None:
         t0 = time.perf_counter()
         self.tokenizer.eval()
-        self.cache = TokenCache.build(self.tokenizer, self.data, progress=self.progress)
+        self._set_cache(TokenCache.build(self.tokenizer, self.data, progress=self.progress))
         self.cache.save(self._cache_path())
         self.state["elapsed"] = time.perf_counter() - t0
         self.state["train_seconds"] += self.state["elapsed"]
 
+    def _set_cache(self, cache: TokenCache) -> None:
+        self.cache = cache
+        self.perturbed_rows = cache.perturbed_rows(self.data, self.k_lat) if self.data.perturbed.any() else None
+
     def _ensure_cache(self) -> TokenCache:
         if self.cache is None:
-            self.cache = TokenCache.load(self._cache_path())
+            self._set_cache(TokenCache.load(self._cache_path()))
         return self.cache
+
+    def _scored_clips(self, index: np.ndarray) -> torch.Tensor | None:
+        """(B, n_clips - 1) bool: the predicted clips of samples ``index`` that L_wm scores, those no
+        perturbed segment rendered (None when the demonstrations hold no perturbed segment)."""
+        if self.perturbed_rows is None:
+            return None
+        flags = self.perturbed_rows[self.cache.sample_latents[torch.as_tensor(index)]]
+        return torch.stack([~clip.any(1) for clip in self.policy.extractor.split_clips(flags)[1:]], 1)
 
     def _phase_teacher(self) -> None:
         self._loop("teacher", lambda: self.teacher_step(self._sample()), self.config.batch_size)
@@ -438,7 +459,7 @@ class Trainer:
         else:
             # One pass gives L_wm and the world state the decoder reads beside the ground-truth latent.
             forced = self.world_model.teacher_forced(text, mask, state, clips, quantizer)
-            out = {"wm": token_loss(forced.logits, clips)}
+            out = {"wm": token_loss(forced.logits, clips, self._scored_clips(index))}
             if cfg.decoder_latents in ("gt", "both"):
                 out["act_gt"] = self.decoder.action_loss(self.decoder(last, target, forced.world_state), actions)
                 act_terms.append(out["act_gt"])
@@ -496,7 +517,8 @@ class Trainer:
         report = {
             "config": asdict(self.config),
             "env_config": self.data.env_config,
-            "demonstrations": {"episodes": int(len(self.data.episode_ids)), "samples": len(self.data)},
+            "demonstrations": {"episodes": int(len(self.data.episode_ids)), "samples": len(self.data),
+                               "labelled": int(len(self.data.labelled))},
             "phases": self.state["phase_stats"],
             "main_samples_per_s": (main.get("steps", 0) * self.config.batch_size / main["seconds"]
                                    if main.get("seconds") else None),

@@ -3,7 +3,7 @@ import torch
 
 from sb3_worldvln.model.config import make_config
 from sb3_worldvln.model.tokenizer import MultiScaleQuantizer
-from sb3_worldvln.model.world_model import WorldModel, sampling_log_probs
+from sb3_worldvln.model.world_model import WorldModel, sampling_log_probs, token_loss
 
 
 def _setup(**kw):
@@ -150,3 +150,18 @@ def test_loss_learns_a_fixed_next_clip():
         loss.backward()
         opt.step()
     assert loss.item() < 0.5 * first
+
+
+def test_token_loss_scores_only_the_chosen_clips():
+    config, wm, quantizer = _setup()
+    text, mask, state, clips = _inputs(config, b=3)
+    logits = wm(text, mask, state, clips, quantizer)
+    everything = torch.ones(3, 2, dtype=torch.bool)
+    torch.testing.assert_close(token_loss(logits, clips, everything), token_loss(logits, clips))
+    # Sample 0 scores clip 1 only, sample 1 clip 2 only, sample 2 nothing: the mean over those tokens.
+    scored = torch.tensor([[True, False], [False, True], [False, False]])
+    per_token = [torch.nn.functional.cross_entropy(lg[b].reshape(-1, lg.shape[-1]), ids[b].reshape(-1),
+                                                   reduction="none")
+                 for b, c in ((0, 0), (1, 1)) for lg, ids in zip(logits[c], clips[1 + c])]
+    torch.testing.assert_close(token_loss(logits, clips, scored), torch.cat(per_token).mean())
+    assert token_loss(logits, clips, torch.zeros(3, 2, dtype=torch.bool)).item() == 0.0
