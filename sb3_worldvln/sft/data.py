@@ -27,9 +27,11 @@ class DemoData:
     ``state``, ``expert_action``, ``action`` (see the demos module); ``perturbed`` (N,) bool, the
     samples whose executed segment was a perturbed one, and ``labelled``, the indices of the others.
 
-    A perturbed segment's frames show the noise while its label is the oracle's action, so it is no
-    training sample: it only takes the agent off the expert path, and the samples after it (the
-    oracle's way back, executed as labelled) are what the policy learns from.
+    A perturbed segment's frames show the noise while its label is the oracle's action, so stage 1
+    (whose targets are a segment's frames and action together) does not train on it: it only takes the
+    agent off the expert path, and the samples after it (the oracle's way back, executed as labelled)
+    are what the policy learns from. Behaviour cloning, which maps the observation before a segment to
+    its label, can use every sample.
     """
 
     def __init__(self, path: str | os.PathLike) -> None:
