@@ -53,9 +53,22 @@ def yaw_error(final_yaw: np.ndarray | float, goal_yaw: np.ndarray | float) -> fl
     return float(err) if err.ndim == 0 else err
 
 
+def success_parts(pos_err_m: float, yaw_err_rad: float, suite: str) -> tuple[bool, bool]:
+    """The two halves of a suite's success rule: (position error within it, yaw error within it).
+
+    Which half an episode misses tells a policy that ends in the wrong place from one that ends there
+    facing the wrong way (the eval report's ``position_ok`` / ``yaw_ok`` rates).
+    """
+    if suite == "uavflow":
+        return bool(pos_err_m <= UAVFLOW_MAX_POSITION_ERROR_M), bool(yaw_err_rad <= UAVFLOW_MAX_YAW_ERROR_RAD)
+    if suite == "indoor":
+        return bool(pos_err_m < INDOOR_MAX_POSITION_ERROR_M), bool(yaw_err_rad < INDOOR_MAX_YAW_ERROR_RAD)
+    raise ValueError(f"suite={suite!r} is not valid; choose one of {SUITES}")
+
+
 def uavflow_success(pos_err_m: float, yaw_err_rad: float) -> bool:
     """UAV-Flow rule (WorldVLN's evaluation): position error <= 3.0 m and yaw error <= 10 degrees."""
-    return bool(pos_err_m <= UAVFLOW_MAX_POSITION_ERROR_M and yaw_err_rad <= UAVFLOW_MAX_YAW_ERROR_RAD)
+    return all(success_parts(pos_err_m, yaw_err_rad, "uavflow"))
 
 
 def success_within(pos_err_m: float, radius_m: float) -> bool:
@@ -65,7 +78,7 @@ def success_within(pos_err_m: float, radius_m: float) -> bool:
 
 def indoor_success(pos_err_m: float, yaw_err_rad: float) -> bool:
     """IndoorUAV rule: position error < 0.5 m and yaw error < 45 degrees (both strict)."""
-    return bool(pos_err_m < INDOOR_MAX_POSITION_ERROR_M and yaw_err_rad < INDOOR_MAX_YAW_ERROR_RAD)
+    return all(success_parts(pos_err_m, yaw_err_rad, "indoor"))
 
 
 def euclidean_distances(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -174,7 +187,8 @@ def episode_metrics(trajectory: np.ndarray, reference: np.ndarray, goal: np.ndar
     :param goal: ``(4,)`` goal pose.
     :param suite: ``"uavflow"`` (success <= 3 m and <= 10 degrees) or ``"indoor"`` (< 0.5 m and < 45
         degrees; adds the weighted NDTW keys).
-    :return: ``position_error`` (m), ``yaw_error_deg``, ``success``, ``success_1m``, ``ne`` (m, equal
+    :return: ``position_error`` (m), ``yaw_error_deg``, ``success`` and its two halves ``position_ok``
+        and ``yaw_ok`` (:func:`success_parts`), ``success_1m``, ``ne`` (m, equal
         to ``position_error``; averaged it is the benchmarks' NE), ``ndtw``, ``sdtw`` and, for
         ``"indoor"``, ``ndtw_weighted``, ``ndtw_pos``, ``ndtw_yaw``, ``w_pos``.
     """
@@ -187,13 +201,15 @@ def episode_metrics(trajectory: np.ndarray, reference: np.ndarray, goal: np.ndar
         raise ValueError(f"goal must be a finite (4,) pose (x, y, z, yaw), got {goal!r}")
     pos_err = float(position_error(trajectory[-1, :3], goal[:3]))
     yaw_err = float(yaw_error(trajectory[-1, 3], goal[3]))
-    rule = uavflow_success if suite == "uavflow" else indoor_success
-    success = rule(pos_err, yaw_err)
+    position_ok, yaw_ok = success_parts(pos_err, yaw_err, suite)
+    success = position_ok and yaw_ok
     ndtw_value = ndtw(reference[:, :3], trajectory[:, :3])
     out = {
         "position_error": pos_err,
         "yaw_error_deg": float(np.degrees(yaw_err)),
         "success": success,
+        "position_ok": position_ok,
+        "yaw_ok": yaw_ok,
         "success_1m": success_within(pos_err, SR_1M_RADIUS_M),
         "ne": pos_err,
         "ndtw": ndtw_value,
@@ -206,6 +222,8 @@ def episode_metrics(trajectory: np.ndarray, reference: np.ndarray, goal: np.ndar
 
 _MEAN_KEYS = {"ne": "ne", "ndtw": "ndtw", "sdtw": "sdtw", "ndtw_weighted": "ndtw_weighted"}
 _PERCENT_KEYS = {"sr": "success", "sr_1m": "success_1m"}
+# Percentages reported where every episode has the field (records written before it existed do not).
+_OPTIONAL_PERCENT_KEYS = {"position_ok": "position_ok", "yaw_ok": "yaw_ok"}
 
 
 def aggregate(per_episode: Sequence[dict], key: str | None = None) -> dict:
@@ -215,8 +233,9 @@ def aggregate(per_episode: Sequence[dict], key: str | None = None) -> dict:
         when grouping, the group key (e.g. ``{**info["metrics"], "class_id": info["class_id"]}``).
     :param key: episode field to group by (``"class_id"``, ``"difficulty"``), or None for overall only.
     :return: ``{"groups": {group: stats} (sorted by group), "overall": stats, "group_mean": stats}``
-        where stats = ``{"n", "sr", "sr_1m"}`` (SR in percent) plus the means of ``ne`` (metres),
-        ``ndtw``, ``sdtw`` and ``ndtw_weighted`` (fractions in [0, 1]) where every episode has them.
+        where stats = ``{"n", "sr", "sr_1m"}`` (SR in percent) plus, where every episode has the field,
+        ``position_ok`` and ``yaw_ok`` (percent within each half of the success rule) and the means of
+        ``ne`` (metres), ``ndtw``, ``sdtw`` and ``ndtw_weighted`` (fractions in [0, 1]).
         ``overall`` averages episodes (the papers' "Average" column: 79.12 for WorldVLN on UAV-Flow is
         the episode-weighted mean of its classes); ``group_mean`` averages the groups' stats.
     """
@@ -247,6 +266,9 @@ def _stats(episodes: Sequence[dict]) -> dict:
         if not all(field in ep for ep in episodes):
             raise ValueError(f"every episode needs {field!r} (from episode_metrics) to compute {name}")
         stats[name] = 100.0 * float(np.mean([bool(ep[field]) for ep in episodes]))
+    for name, field in _OPTIONAL_PERCENT_KEYS.items():
+        if all(field in ep for ep in episodes):
+            stats[name] = 100.0 * float(np.mean([bool(ep[field]) for ep in episodes]))
     for name, field in _MEAN_KEYS.items():
         if all(field in ep for ep in episodes):
             stats[name] = float(np.mean([ep[field] for ep in episodes]))

@@ -31,8 +31,8 @@ from sb3_worldvln.io import atomic_write_text
 
 SUITES = ("uavflow", "indoor")
 SPLITS = ("val", "test")
-METRICS = ("sr", "sr_1m", "ne", "ndtw", "sdtw")
-CLASS_METRICS = ("sr", "sr_1m", "ne", "ndtw")
+METRICS = ("sr", "sr_1m", "position_ok", "yaw_ok", "ne", "ndtw", "sdtw")
+CLASS_METRICS = ("sr", "sr_1m", "position_ok", "yaw_ok", "ne", "ndtw")
 # Env config fields a user may set for a baseline; for a model they come from its spaces.
 ENV_FLAGS = ("height", "width", "context_frames", "segment_len", "max_segments")
 
@@ -190,6 +190,9 @@ def format_report(report: dict[str, Any]) -> str:
              ev.format_table(rows, "sr"), ""]
     if report["suite"] == "indoor":
         lines += ["NDTW per difficulty:", "", ev.format_table(rows, "ndtw"), ""]
+    # Success needs both halves of the rule: these say whether a miss ends in the wrong place or facing wrong.
+    lines += ["Within the position rule % (final position error):", "", ev.format_table(rows, "position_ok"), "",
+              "Within the yaw rule % (final heading error):", "", ev.format_table(rows, "yaw_ok"), ""]
     lines += [ev.format_overview(rows), ""]
     std = report["std"]
     lines.append(f"mean +- std over {len(report['seeds'])} seed(s): SR {report['sr']:.1f} +- {std['sr']:.1f} %, "

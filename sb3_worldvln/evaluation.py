@@ -98,16 +98,20 @@ class EvalResult:
         return "class_id" if self.suite == "uavflow" else "difficulty"
 
     def summary(self) -> dict:
-        """JSON-ready summary: overall ``sr``, ``sr_1m``, ``ne``, ``ndtw`` and per-class ``classes``."""
+        """JSON-ready summary: overall ``sr``, ``sr_1m``, ``position_ok``, ``yaw_ok`` (percent within each
+        half of the success rule), ``ne``, ``ndtw`` and the same per class in ``classes``."""
         agg = metrics.aggregate(self.episodes, self.group_key)
-        overall = agg["overall"]
         ndtw_key = "ndtw_weighted" if self.suite == "indoor" else "ndtw"
-        classes = {g: {"n": s["n"], "sr": s["sr"], "sr_1m": s["sr_1m"], "ne": s["ne"], "ndtw": s[ndtw_key]}
-                   for g, s in agg["groups"].items()}
+
+        def table_stats(s: dict) -> dict:
+            return {"sr": s["sr"], "sr_1m": s["sr_1m"], "position_ok": s["position_ok"], "yaw_ok": s["yaw_ok"],
+                    "ne": s["ne"], "ndtw": s[ndtw_key]}
+
+        classes = {g: {"n": s["n"], **table_stats(s)} for g, s in agg["groups"].items()}
         return {
             "suite": self.suite, "split": self.split, "instructions": self.instructions, "policy": self.policy,
-            "episodes": len(self.episodes), "sr": overall["sr"], "sr_1m": overall["sr_1m"],
-            "ne": overall["ne"], "ndtw": overall[ndtw_key], "sdtw": overall["sdtw"], "classes": classes,
+            "episodes": len(self.episodes), **table_stats(agg["overall"]), "sdtw": agg["overall"]["sdtw"],
+            "classes": classes,
         }
 
 

@@ -37,7 +37,9 @@ def test_baselines_write_the_json_keys(tmp_path):
     assert hover["sr"] == 0.0 and hover["seeds"] == [0]
     assert sum(c["n"] for c in hover["classes"].values()) == 10
     for stats in hover["classes"].values():
-        assert set(stats) >= {"n", "sr", "ne", "ndtw"}
+        assert set(stats) >= {"n", "sr", "ne", "ndtw", "position_ok", "yaw_ok"}
+    # Hovering keeps a Turn episode's position but not its heading (30-75 degrees off the goal's).
+    assert (hover["classes"]["turn"]["position_ok"], hover["classes"]["turn"]["yaw_ok"]) == (100.0, 0.0)
 
     md = tmp_path / "oracle.md"
     rc, oracle = _eval(tmp_path, "--model", "oracle", "--suite", "indoor", "--split", "test", "--episodes", "3",
@@ -45,6 +47,7 @@ def test_baselines_write_the_json_keys(tmp_path):
     assert rc == 0 and oracle["sr"] == 100.0 and set(oracle["classes"]) == {"easy", "medium", "hard"}
     text = md.read_text()
     assert "NDTW per difficulty" in text and "| oracle | fixed | 100.0 | 100.0 | 100.0 | 100.0 |" in text
+    assert "Within the position rule" in text and "Within the yaw rule" in text
 
 
 def test_random_seeds_report_mean_and_spread(tmp_path):

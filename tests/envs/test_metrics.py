@@ -142,6 +142,7 @@ def test_episode_metrics_uavflow_at_threshold():
     assert out["position_error"] == out["ne"] == 3.0
     assert out["yaw_error_deg"] == pytest.approx(10.0)
     assert out["success"] is True and out["success_1m"] is False
+    assert out["position_ok"] is True and out["yaw_ok"] is True
     # DTW: pairs (0,0), (1,1), (2,2) cost 0 + 0 + 3 -> nDTW = exp(-3 / (3 * 3)).
     assert out["ndtw"] == pytest.approx(math.exp(-1 / 3))
     assert out["sdtw"] == out["ndtw"]
@@ -163,6 +164,26 @@ def test_episode_metrics_indoor():
     assert m.episode_metrics(off, ref, goal, "indoor")["success"] is False
     assert m.episode_metrics(off, ref, goal, "uavflow")["success"] is True
     assert m.episode_metrics(off, ref, goal, "indoor")["success_1m"] is True
+
+
+@pytest.mark.parametrize("suite, pos, yaw_deg, parts", [
+    ("uavflow", 2.0, 20.0, (True, False)),   # in place, facing wrong: the yaw half is missed
+    ("uavflow", 3.5, 5.0, (False, True)),
+    ("uavflow", 3.0, 10.0, (True, True)),    # both bounds inclusive
+    ("indoor", 0.5, 10.0, (False, True)),    # both bounds strict
+    ("indoor", 0.2, 45.0, (True, False)),
+])
+def test_success_parts_say_which_half_of_the_rule_an_episode_missed(suite, pos, yaw_deg, parts):
+    assert m.success_parts(pos, yaw_deg * DEG, suite) == parts
+    goal = np.array([0.0, 0.0, 5.0, 0.0])
+    final = [pos, 0.0, 5.0, yaw_deg * DEG]
+    out = m.episode_metrics(_poses([[0, 0, 5, 0], final]), _poses([[0, 0, 5, 0], [0, 0, 5, 0]]), goal, suite)
+    assert (out["position_ok"], out["yaw_ok"]) == parts and out["success"] is all(parts)
+
+
+def test_success_parts_reject_an_unknown_suite():
+    with pytest.raises(ValueError, match="suite='outdoor'"):
+        m.success_parts(0.0, 0.0, "outdoor")
 
 
 def test_episode_metrics_validation():
@@ -199,7 +220,14 @@ def test_aggregate_per_class_overall_and_group_mean():
     assert out["overall"]["n"] == 6 and out["overall"]["sr"] == pytest.approx(400 / 6)
     assert out["group_mean"]["n"] == 2 and out["group_mean"]["sr"] == pytest.approx(62.5)
     assert out["group_mean"]["ndtw"] == pytest.approx((0.475 + 0.6) / 2)
+    assert "position_ok" not in out["overall"]  # only where every episode has the field
     json.dumps(out)
+    halves = [dict(ep, position_ok=p, yaw_ok=y) for ep, p, y in
+              zip(eps, (True, True, True, True, True, False), (True, False, True, True, True, False))]
+    out = m.aggregate(halves, "class_id")
+    assert (out["groups"]["turn"]["position_ok"], out["groups"]["turn"]["yaw_ok"]) == (100.0, 50.0)
+    assert (out["groups"]["approach"]["position_ok"], out["groups"]["approach"]["yaw_ok"]) == (75.0, 75.0)
+    assert out["overall"]["yaw_ok"] == pytest.approx(400 / 6)
 
 
 def test_aggregate_without_key_and_errors():
