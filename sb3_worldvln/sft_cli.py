@@ -36,6 +36,7 @@ def model_override(item: str) -> tuple[str, object]:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from sb3_worldvln.sft.demos import DemoSpec
     from sb3_worldvln.sft.train import LR_SCHEDULES, SFTConfig
 
     parser.add_argument("--suite", default="uavflow", choices=sorted(SUITE_ALIASES))
@@ -43,10 +44,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--demos", default=None, help="demonstration folder (default OUT/demos)")
     parser.add_argument("--episodes", type=int, default=2000, help="oracle demonstration episodes (train split)")
     parser.add_argument("--n-envs", type=int, default=32, help="episodes simulated side by side while collecting")
-    parser.add_argument("--noise-prob", type=float, default=0.0,
+    parser.add_argument("--noise-prob", type=float, default=DemoSpec.noise_prob,
                         help="DAgger-style: share of segments executing a perturbed action; those are history "
                              "only, the oracle's way back after them is what the policy learns from")
-    parser.add_argument("--noise-scale", type=float, default=0.5,
+    parser.add_argument("--noise-scale", type=float, default=DemoSpec.noise_scale,
                         help="standard deviation of the perturbation, normalised action units (default: %(default)s)")
     parser.add_argument("--instructions", default="fixed", metavar="{fixed,open,mixed,FILE}",
                         help="phrasing of the demonstrations' instructions: mixed = Fixed or Open per episode, "
