@@ -6,9 +6,9 @@ import torch
 from stable_baselines3.common.distributions import Distribution
 from torch import nn
 
-from sb3_worldvln.model.action_decoder import bin_centers, expected_action, value_to_bin
+from sb3_worldvln.model.action_decoder import bin_centers, expected_action, local_expected_action, value_to_bin
 
-DETERMINISTIC_MODES = ("expected", "argmax")
+DETERMINISTIC_MODES = ("expected", "argmax", "local")
 
 
 def check_deterministic_mode(mode: str) -> None:
@@ -30,13 +30,15 @@ class BinnedCategoricalDistribution(Distribution):
       whole segment, (B,). The clip range of PPO / GRPO ratios refers to this sum.
     * ``entropy()`` is the sum of the per-value categorical entropies (nats), (B,).
     * ``mode()`` (``deterministic=True``) returns the expected bin centre under the logits by default
-      (``deterministic_mode="expected"``: finer than the bin width; the calibration run's recipe), or
-      the most likely bin's centre (``"argmax"``). Either way ``log_prob`` of it is that of the bin it
-      falls in.
+      (``deterministic_mode="expected"``: finer than the bin width; the calibration run's recipe), the
+      most likely bin's centre (``"argmax"``), or the expected centre over the most likely bin and its
+      two neighbours (``"local"``: finer than a bin without averaging separate modes; see
+      :func:`~sb3_worldvln.model.action_decoder.local_expected_action`). Either way ``log_prob`` of it
+      is that of the bin it falls in.
 
     :param action_dim: number of action values (K * A).
     :param n_bins: bins per value (odd, so one bin is centred on 0: exact hovering / stop).
-    :param deterministic_mode: ``"expected"`` or ``"argmax"``.
+    :param deterministic_mode: ``"expected"``, ``"argmax"`` or ``"local"``.
     """
 
     def __init__(self, action_dim: int, n_bins: int = 21, deterministic_mode: str = "expected") -> None:
@@ -81,6 +83,8 @@ class BinnedCategoricalDistribution(Distribution):
         logits = self._check()
         if self.deterministic_mode == "expected":
             return expected_action(logits)
+        if self.deterministic_mode == "local":
+            return local_expected_action(logits)
         return bin_centers(self.n_bins, logits.device)[logits.argmax(-1)]
 
     def actions_from_params(self, action_logits: torch.Tensor, deterministic: bool = False) -> torch.Tensor:

@@ -95,8 +95,8 @@ class WorldVLNPolicy(ActorCriticPolicy):
     :param lr_schedule: learning-rate schedule (SB3).
     :param preset: ``"tiny"``, ``"small"`` (CPU default) or ``"base"``.
     :param latent_sampling: sample latent tokens and include their log-probability (see module doc).
-    :param deterministic_mode: binned head, ``deterministic=True``: ``"expected"`` bin centre (default)
-        or ``"argmax"`` bin centre.
+    :param deterministic_mode: binned head, ``deterministic=True``: ``"expected"`` bin centre (default),
+        ``"argmax"`` bin centre, or ``"local"`` (expected centre around the most likely bin).
     :param freeze_tokenizer: keep the video tokenizer fixed (it is trained in stage 1, then frozen).
     :param log_std_init: initial log standard deviation of the Gaussian head (``action_head="gaussian"``).
     :param optimizer_class, optimizer_kwargs: as in SB3 (only trainable parameters are optimised).
@@ -171,8 +171,9 @@ class WorldVLNPolicy(ActorCriticPolicy):
 
     def set_deterministic_mode(self, mode: str) -> None:
         """What ``predict(deterministic=True)`` returns from the binned head from now on: the expected
-        (``"expected"``) or the most likely (``"argmax"``) bin centre of each action value. The Gaussian
-        head's deterministic action is its mean either way."""
+        (``"expected"``) or the most likely (``"argmax"``) bin centre of each action value, or the
+        expected centre over the most likely bin and its neighbours (``"local"``). The Gaussian head's
+        deterministic action is its mean either way."""
         check_deterministic_mode(mode)
         self.deterministic_mode = mode
         if isinstance(self.action_dist, BinnedCategoricalDistribution):

@@ -87,6 +87,10 @@ def test_binned_distribution_log_prob_entropy_by_hand():
     assert dist.mode()[0].tolist() == pytest.approx([0.2, -0.8 / 3], abs=1e-6)
     argmax = BinnedCategoricalDistribution(2, 3, "argmax").proba_distribution(logits)
     assert argmax.mode()[0].tolist() == pytest.approx([2 / 3, -2 / 3], abs=1e-6)
+    # Around the most likely bin (both neighbours of a centre bin, one of an end bin): (0.5 * 2/3) / 0.8
+    # for the first value, (-0.6 * 2/3) / 0.8 for the second.
+    local = BinnedCategoricalDistribution(2, 3, "local").proba_distribution(logits)
+    assert local.mode()[0].tolist() == pytest.approx([5 / 12, -0.5], abs=1e-6)
 
 
 def test_sampled_actions_map_back_to_their_bins():
@@ -288,6 +292,9 @@ def test_set_deterministic_mode_switches_expected_and_argmax_bin_centres():
     centres = bin_centers(policy.config.n_bins, torch.device("cpu")).numpy()
     on_centre = lambda a: np.isclose(a[..., None], centres, atol=1e-6).any(-1)  # noqa: E731
     assert on_centre(argmax).all() and not on_centre(expected).all()
+    policy.set_deterministic_mode("local")
+    local, _ = policy.predict(obs, deterministic=True)
+    assert (np.abs(local - argmax) <= 2.0 / policy.config.n_bins + 1e-6).all() and not on_centre(local).all()
     policy.set_deterministic_mode("expected")
     np.testing.assert_allclose(policy.predict(obs, deterministic=True)[0], expected, atol=1e-6)
     with pytest.raises(ValueError, match="deterministic_mode='mode' is not valid"):

@@ -58,6 +58,20 @@ def expected_action(logits: torch.Tensor) -> torch.Tensor:
     return logits.softmax(-1) @ bin_centers(logits.shape[-1], logits.device)
 
 
+def local_expected_action(logits: torch.Tensor, window: int = 1) -> torch.Tensor:
+    """Expected bin centre over the most likely bin and its ``window`` neighbours on each side
+    (renormalised): (..., n_bins) -> (...).
+
+    Finer than the bin width like :func:`expected_action`, without its averaging of modes: where the
+    head splits its mass between turning right (0.6) and left (0.25), the full expectation is a third
+    of a turn that neither mode asks for; this stays at the likelier one.
+    """
+    n_bins = logits.shape[-1]
+    offset = torch.arange(n_bins, device=logits.device) - logits.argmax(-1, keepdim=True)
+    weights = logits.softmax(-1) * (offset.abs() <= window)
+    return (weights / weights.sum(-1, keepdim=True)) @ bin_centers(n_bins, logits.device)
+
+
 class FactorisedBlock(nn.Module):
     """Divided space-time attention block: temporal attention, spatial attention, MLP (pre-norm)."""
 

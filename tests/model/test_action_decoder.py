@@ -8,6 +8,7 @@ from sb3_worldvln.model.action_decoder import (
     bin_centers,
     expected_action,
     hl_gauss_targets,
+    local_expected_action,
     value_to_bin,
 )
 from sb3_worldvln.model.config import make_config
@@ -32,6 +33,19 @@ def test_hl_gauss_targets():
     # Expected value of the soft target: the value itself inside, pulled in at the edge (the mass
     # beyond 1 is cut off): by hand, bins 20/19/18 hold 0.408/0.088/0.004 of 0.5 -> 0.9345.
     assert expected_action(t.log()).tolist() == pytest.approx([0.0, 0.5, 0.9345], abs=0.002)
+
+
+def test_local_expected_action_by_hand():
+    # Five bins, centres -0.8 -0.4 0 0.4 0.8.
+    probs = torch.tensor([[0.55, 0.1, 0.05, 0.05, 0.25],   # two modes: the full mean is -0.26
+                          [0.05, 0.05, 0.3, 0.4, 0.2],     # mode inside: its bin and both neighbours
+                          [0.1, 0.2, 0.4, 0.2, 0.1]])      # symmetric
+    local = local_expected_action(probs.log())
+    assert local.tolist() == pytest.approx([-0.48 / 0.65, 0.32 / 0.9, 0.0], abs=1e-6)
+    assert expected_action(probs.log())[0].item() == pytest.approx(-0.26, abs=1e-6)
+    # A window as wide as the bins is the full expectation; window 0 is the argmax centre.
+    torch.testing.assert_close(local_expected_action(probs.log(), window=4), expected_action(probs.log()))
+    assert local_expected_action(probs.log(), window=0).tolist() == pytest.approx([-0.8, 0.4, 0.0], abs=1e-6)
 
 
 @pytest.mark.parametrize(
