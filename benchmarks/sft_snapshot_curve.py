@@ -8,7 +8,8 @@ Train once with snapshots, then evaluate every snapshot (and the final model) on
     python benchmarks/sft_snapshot_curve.py --run runs/curve --json curve.json --markdown curve.md
 
 ``--minutes`` picks which snapshots to evaluate (default: every one the run's ``history.json`` lists);
-the final ``model.zip`` follows, at the run's total training minutes. UAVFlow is evaluated with Fixed
+the final ``model.zip`` follows, at the run's total training minutes. ``--deterministic-mode`` sets how
+the models pick their deterministic actions (default: each model's own, ``expected``). UAVFlow is evaluated with Fixed
 and Open instructions, IndoorUAV with Fixed; the JSON holds one record per snapshot and instruction style.
 """
 
@@ -18,6 +19,7 @@ import argparse
 import json
 import os
 
+from sb3_worldvln.distributions import DETERMINISTIC_MODES
 from sb3_worldvln.eval_cli import load_model, model_env_config
 from sb3_worldvln.evaluation import SB3Policy, evaluate, format_overview, format_table
 from sb3_worldvln.io import atomic_write_text
@@ -44,6 +46,8 @@ def main() -> int:
     parser.add_argument("--instructions", nargs="+", default=None,
                         help="instruction styles (default: fixed open on UAVFlow, fixed on IndoorUAV)")
     parser.add_argument("--episodes", type=int, default=None, help="first N test episodes (default: all)")
+    parser.add_argument("--deterministic-mode", default=None, choices=DETERMINISTIC_MODES,
+                        help="the models' deterministic action (default: each model's own)")
     parser.add_argument("--n-envs", type=int, default=16)
     parser.add_argument("--json", required=True)
     parser.add_argument("--markdown", default=None)
@@ -57,6 +61,8 @@ def main() -> int:
     records, summaries = [], []
     for minutes, path in snapshots(args.run, history, args.minutes):
         model = load_model(path, "cpu")
+        if args.deterministic_mode is not None:
+            model.policy.set_deterministic_mode(args.deterministic_mode)
         env_config = model_env_config(model)
         name = f"{minutes:.3g} min"
         for style in styles:
@@ -66,6 +72,7 @@ def main() -> int:
             summary = result.summary()
             summaries.append(summary)
             records.append({"minutes": minutes, "model": os.path.basename(path),
+                            "deterministic_mode": model.policy.deterministic_mode,
                             "main_steps": steps.get(minutes, history["phases"]["main"]["steps"]), **summary})
             atomic_write_text(args.json, json.dumps(records, indent=1) + "\n")
     text = "\n\n".join([format_table([s for s in summaries if s["instructions"] == style]) for style in styles]

@@ -287,9 +287,11 @@ def test_snapshot_curve_benchmark_evaluates_every_snapshot(demos, tmp_path):
     script = os.path.join(os.path.dirname(__file__), os.pardir, "benchmarks", "sft_snapshot_curve.py")
     out = tmp_path / "curve.json"
     subprocess.run([sys.executable, script, "--run", str(tmp_path), "--episodes", "3", "--n-envs", "3",
-                    "--json", str(out), "--markdown", str(tmp_path / "curve.md")], check=True, capture_output=True)
+                    "--deterministic-mode", "local", "--json", str(out), "--markdown", str(tmp_path / "curve.md")],
+                   check=True, capture_output=True)
     records = json.loads(out.read_text())
     assert [(r["minutes"], r["instructions"]) for r in records][0] == (1e-4, "fixed")
+    assert {r["deterministic_mode"] for r in records} == {"local"}
     assert [r["model"] for r in records] == ["model_0.0001min.zip"] * 2 + [MODEL_ZIP] * 2
     assert [r["main_steps"] for r in records] == [1, 1, 3, 3]
     assert all(r["episodes"] == 3 and 0 <= r["sr"] <= 100 for r in records)
