@@ -6,9 +6,15 @@ import torch
 from stable_baselines3.common.distributions import Distribution
 from torch import nn
 
-from sb3_worldvln.model.action_decoder import bin_centers, expected_action, local_expected_action, value_to_bin
+from sb3_worldvln.model.action_decoder import (
+    bin_centers,
+    calibrated_expected_action,
+    expected_action,
+    local_expected_action,
+    value_to_bin,
+)
 
-DETERMINISTIC_MODES = ("expected", "argmax", "local")
+DETERMINISTIC_MODES = ("expected", "argmax", "local", "calibrated")
 
 
 def check_deterministic_mode(mode: str) -> None:
@@ -33,15 +39,21 @@ class BinnedCategoricalDistribution(Distribution):
       (``deterministic_mode="expected"``: finer than the bin width; the calibration run's recipe), the
       most likely bin's centre (``"argmax"``), or the expected centre over the most likely bin and its
       two neighbours (``"local"``: finer than a bin without averaging separate modes; see
-      :func:`~sb3_worldvln.model.action_decoder.local_expected_action`). Either way ``log_prob`` of it
-      is that of the bin it falls in.
+      :func:`~sb3_worldvln.model.action_decoder.local_expected_action`), or the expected centre mapped
+      back through the HL-Gauss targets' bias near the ends of [-1, 1] (``"calibrated"``: a perfectly
+      fit full-speed target decodes to 1.0, not 0.934; see
+      :func:`~sb3_worldvln.model.action_decoder.calibrated_expected_action`). Either way ``log_prob``
+      of it is that of the bin it falls in.
 
     :param action_dim: number of action values (K * A).
     :param n_bins: bins per value (odd, so one bin is centred on 0: exact hovering / stop).
-    :param deterministic_mode: ``"expected"``, ``"argmax"`` or ``"local"``.
+    :param deterministic_mode: ``"expected"``, ``"argmax"``, ``"local"`` or ``"calibrated"``.
+    :param hl_gauss_sigma: width of the HL-Gauss targets the logits were trained on, in bins (what
+        ``"calibrated"`` undoes).
     """
 
-    def __init__(self, action_dim: int, n_bins: int = 21, deterministic_mode: str = "expected") -> None:
+    def __init__(self, action_dim: int, n_bins: int = 21, deterministic_mode: str = "expected",
+                 hl_gauss_sigma: float = 0.75) -> None:
         super().__init__()
         check_deterministic_mode(deterministic_mode)
         if n_bins < 2:
@@ -49,6 +61,7 @@ class BinnedCategoricalDistribution(Distribution):
         self.action_dim = action_dim
         self.n_bins = n_bins
         self.deterministic_mode = deterministic_mode
+        self.hl_gauss_sigma = hl_gauss_sigma
         self.logits: torch.Tensor | None = None
 
     def proba_distribution_net(self, latent_dim: int) -> nn.Module:
@@ -85,6 +98,8 @@ class BinnedCategoricalDistribution(Distribution):
             return expected_action(logits)
         if self.deterministic_mode == "local":
             return local_expected_action(logits)
+        if self.deterministic_mode == "calibrated":
+            return calibrated_expected_action(logits, self.hl_gauss_sigma)
         return bin_centers(self.n_bins, logits.device)[logits.argmax(-1)]
 
     def actions_from_params(self, action_logits: torch.Tensor, deterministic: bool = False) -> torch.Tensor:

@@ -51,8 +51,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--stochastic", action="store_true", help="sample the model's actions (default: mode)")
     parser.add_argument("--deterministic-mode", default=None, choices=DETERMINISTIC_MODES,
                         help="a WorldVLN model's deterministic action: the expected or the most likely bin "
-                             "centre, or local (the expected centre over the most likely bin and its "
-                             "neighbours) (default: the model's own, expected unless it was built otherwise)")
+                             "centre, local (the expected centre over the most likely bin and its neighbours) or "
+                             "calibrated (the expected centre without the soft targets' shortfall near +-1) "
+                             "(default: the model's own, expected unless it was built otherwise)")
     parser.add_argument("--n-envs", type=int, default=16, help="episodes simulated side by side (default: 16)")
     parser.add_argument("--device", default="cpu", help="torch device of the model (default: cpu)")
     parser.add_argument("--json", default=None, metavar="OUT", help="write the results as JSON")

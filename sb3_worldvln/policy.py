@@ -96,7 +96,8 @@ class WorldVLNPolicy(ActorCriticPolicy):
     :param preset: ``"tiny"``, ``"small"`` (CPU default) or ``"base"``.
     :param latent_sampling: sample latent tokens and include their log-probability (see module doc).
     :param deterministic_mode: binned head, ``deterministic=True``: ``"expected"`` bin centre (default),
-        ``"argmax"`` bin centre, or ``"local"`` (expected centre around the most likely bin).
+        ``"argmax"`` bin centre, ``"local"`` (expected centre around the most likely bin) or
+        ``"calibrated"`` (expected centre without the HL-Gauss targets' shortfall at the ends).
     :param freeze_tokenizer: keep the video tokenizer fixed (it is trained in stage 1, then frozen).
     :param log_std_init: initial log standard deviation of the Gaussian head (``action_head="gaussian"``).
     :param optimizer_class, optimizer_kwargs: as in SB3 (only trainable parameters are optimised).
@@ -172,7 +173,8 @@ class WorldVLNPolicy(ActorCriticPolicy):
     def set_deterministic_mode(self, mode: str) -> None:
         """What ``predict(deterministic=True)`` returns from the binned head from now on: the expected
         (``"expected"``) or the most likely (``"argmax"``) bin centre of each action value, or the
-        expected centre over the most likely bin and its neighbours (``"local"``). The Gaussian head's
+        expected centre over the most likely bin and its neighbours (``"local"``), or the expected
+        centre mapped back through the HL-Gauss targets' bias (``"calibrated"``). The Gaussian head's
         deterministic action is its mean either way."""
         check_deterministic_mode(mode)
         self.deterministic_mode = mode
@@ -182,7 +184,8 @@ class WorldVLNPolicy(ActorCriticPolicy):
     def _new_action_dist(self) -> Distribution:
         n_values = self.config.segment_len * self.config.action_dim
         if self.config.action_head == "categorical":
-            return BinnedCategoricalDistribution(n_values, self.config.n_bins, self.deterministic_mode)
+            return BinnedCategoricalDistribution(n_values, self.config.n_bins, self.deterministic_mode,
+                                                 self.config.hl_gauss_sigma)
         return DiagGaussianDistribution(n_values)
 
     def _get_constructor_parameters(self) -> dict[str, Any]:

@@ -9,7 +9,7 @@ from stable_baselines3.common.env_util import make_vec_env
 from torch import nn
 
 from sb3_worldvln.distributions import BinnedCategoricalDistribution
-from sb3_worldvln.model.action_decoder import bin_centers
+from sb3_worldvln.model.action_decoder import bin_centers, calibrated_expected_action
 from sb3_worldvln.policy import WorldVLNPolicy
 
 
@@ -91,6 +91,8 @@ def test_binned_distribution_log_prob_entropy_by_hand():
     # for the first value, (-0.6 * 2/3) / 0.8 for the second.
     local = BinnedCategoricalDistribution(2, 3, "local").proba_distribution(logits)
     assert local.mode()[0].tolist() == pytest.approx([5 / 12, -0.5], abs=1e-6)
+    calibrated = BinnedCategoricalDistribution(2, 3, "calibrated", hl_gauss_sigma=0.5).proba_distribution(logits)
+    torch.testing.assert_close(calibrated.mode(), calibrated_expected_action(logits.log_softmax(-1), 0.5))
 
 
 def test_sampled_actions_map_back_to_their_bins():
@@ -295,6 +297,12 @@ def test_set_deterministic_mode_switches_expected_and_argmax_bin_centres():
     policy.set_deterministic_mode("local")
     local, _ = policy.predict(obs, deterministic=True)
     assert (np.abs(local - argmax) <= 2.0 / policy.config.n_bins + 1e-6).all() and not on_centre(local).all()
+    policy.set_deterministic_mode("calibrated")
+    calibrated, _ = policy.predict(obs, deterministic=True)
+    # Pulled out towards +-1 from the expected value, never in; equal in mid-range.
+    assert (np.abs(calibrated) >= np.abs(expected) - 1e-4).all() and (np.abs(calibrated) <= 1).all()
+    mid = np.abs(expected) < 0.5
+    np.testing.assert_allclose(calibrated[mid], expected[mid], atol=1e-3)
     policy.set_deterministic_mode("expected")
     np.testing.assert_allclose(policy.predict(obs, deterministic=True)[0], expected, atol=1e-6)
     with pytest.raises(ValueError, match="deterministic_mode='mode' is not valid"):

@@ -17,6 +17,7 @@ is the expected value. A Gaussian-mean head (L1 loss) is the alternative.
 
 from __future__ import annotations
 
+import functools
 import math
 
 import torch
@@ -70,6 +71,35 @@ def local_expected_action(logits: torch.Tensor, window: int = 1) -> torch.Tensor
     offset = torch.arange(n_bins, device=logits.device) - logits.argmax(-1, keepdim=True)
     weights = logits.softmax(-1) * (offset.abs() <= window)
     return (weights / weights.sum(-1, keepdim=True)) @ bin_centers(n_bins, logits.device)
+
+
+_CALIBRATION_GRID = 4001  # values of y in [-1, 1]: interpolation error < 1e-6 at 21 bins
+
+
+@functools.lru_cache(maxsize=16)
+def _expected_of_hl_gauss(n_bins: int, sigma_bins: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """(grid values y, expected_action of their HL-Gauss targets f(y)), both (GRID,) float32 on the
+    CPU: the map a perfectly fit binned head applies to its targets, increasing in y."""
+    y = torch.linspace(-1, 1, _CALIBRATION_GRID)
+    return y, expected_action(hl_gauss_targets(y, n_bins, sigma_bins).clamp_min(1e-30).log())
+
+
+def calibrated_expected_action(logits: torch.Tensor, sigma_bins: float) -> torch.Tensor:
+    """:func:`expected_action` mapped back through the bias of the HL-Gauss targets it was trained on:
+    (..., n_bins) -> (...), in [-1, 1].
+
+    The soft target of a value near the end of [-1, 1] loses the Gaussian mass past the end, so even a
+    perfect fit of the target 1.0 has expected value 0.934 (21 bins, sigma 0.75): full-speed waypoints
+    fly 0.47 m instead of 0.5. Inverting that map f (linear interpolation on a fine grid; f(y) = y to
+    within 0.001 for |y| <= 0.7) gives 1.0 back for it and leaves mid-range actions as they are.
+
+    :param sigma_bins: the HL-Gauss width the head was trained with (``config.hl_gauss_sigma``).
+    """
+    grid, f = (t.to(logits.device) for t in _expected_of_hl_gauss(logits.shape[-1], float(sigma_bins)))
+    x = expected_action(logits).clamp(f[0], f[-1]).contiguous()
+    hi = torch.searchsorted(f, x).clamp(1, len(f) - 1)
+    f0, f1 = f[hi - 1], f[hi]
+    return grid[hi - 1] + (x - f0) / (f1 - f0) * (grid[hi] - grid[hi - 1])
 
 
 class FactorisedBlock(nn.Module):

@@ -6,6 +6,7 @@ from sb3_worldvln.model.action_decoder import (
     VideoActionTeacher,
     alignment_loss,
     bin_centers,
+    calibrated_expected_action,
     expected_action,
     hl_gauss_targets,
     local_expected_action,
@@ -33,6 +34,25 @@ def test_hl_gauss_targets():
     # Expected value of the soft target: the value itself inside, pulled in at the edge (the mass
     # beyond 1 is cut off): by hand, bins 20/19/18 hold 0.408/0.088/0.004 of 0.5 -> 0.9345.
     assert expected_action(t.log()).tolist() == pytest.approx([0.0, 0.5, 0.9345], abs=0.002)
+
+
+def test_calibrated_expected_action_undoes_the_targets_shortfall():
+    values = torch.tensor([-1.0, -0.97, -0.5, 0.0, 0.3, 0.9, 1.0])
+    for n_bins, sigma in ((21, 0.75), (11, 1.5)):
+        perfect_fit = hl_gauss_targets(values, n_bins, sigma).log()
+        expected = expected_action(perfect_fit)
+        assert expected[-1].item() < 0.95  # the bias it undoes: 0.9345 at 21 bins (see above)
+        calibrated = calibrated_expected_action(perfect_fit, sigma)
+        assert calibrated.tolist() == pytest.approx(values.tolist(), abs=1e-4)
+    # Mid-range values are left as they are; mass beyond what a target of 1 gives clamps to 1, and
+    # a symmetric head stays at 0.
+    inside = torch.randn(50, 21)
+    inside[:, :3] = inside[:, -3:] = -30.0
+    torch.testing.assert_close(calibrated_expected_action(inside, 0.75), expected_action(inside), atol=1e-3, rtol=0)
+    top_bin = torch.full((1, 21), -30.0)
+    top_bin[0, -1] = 0.0
+    assert calibrated_expected_action(top_bin, 0.75).item() == pytest.approx(1.0, abs=1e-6)
+    assert calibrated_expected_action(torch.zeros(1, 21), 0.75).item() == pytest.approx(0.0, abs=1e-6)
 
 
 def test_local_expected_action_by_hand():
