@@ -73,6 +73,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="L_act on predicted latents does not train the world model")
     parser.add_argument("--no-teacher", action="store_true",
                         help="skip the teacher + alignment phases (paper appendix; on by default)")
+    parser.add_argument("--tokenizer-last", action="store_true",
+                        help="freeze the tokenizer where its phase ends, not at its best smoothed "
+                             "reconstruction (the behaviour of runs before tokenizer_keep_best)")
     parser.add_argument("--eval-every", type=float, default=0.0,
                         help="validation SR every N minutes of the main phase (no policy exists before it; 0: never)")
     parser.add_argument("--eval-episodes", type=int, default=40, help="episodes per periodic validation")
@@ -108,6 +111,7 @@ def run(args: argparse.Namespace) -> int:
         lr_schedule=args.lr_schedule, lr_final_ratio=args.lr_final_ratio,
         wm_weight=args.wm_weight, act_weight=args.act_weight,
         decoder_latents=args.decoder_latents, predicted_grad=not args.no_predicted_grad, teacher=not args.no_teacher,
+        tokenizer_keep_best=not args.tokenizer_last,
         eval_every_minutes=args.eval_every, eval_episodes=args.eval_episodes, final_eval_episodes=args.final_eval,
         checkpoint_minutes=args.checkpoint_minutes, snapshot_minutes=tuple(args.snapshot_minutes),
         tokenizer_share=args.tokenizer_share, teacher_share=args.teacher_share, align_share=args.align_share,

@@ -225,6 +225,44 @@ def test_tokenizer_phase_reduces_reconstruction_error_and_freezes_the_tokenizer(
     assert not any(p.requires_grad for p in trainer.tokenizer.parameters())
 
 
+@pytest.mark.parametrize("keep_best", [True, False])
+def test_tokenizer_is_frozen_at_its_best_smoothed_reconstruction(demos, tmp_path, keep_best):
+    trainer = Trainer(DemoData(demos), tmp_path, _config(tokenizer_keep_best=keep_best,
+                                                         max_steps=dict(tokenizer=200, main=0)), progress=False)
+    weight = next(trainer.tokenizer.parameters())
+    start = weight.detach().clone()
+
+    def scripted_step(index):  # the weight counts the steps; the loss dips over steps 101-150, then spikes
+        with torch.no_grad():
+            weight.add_(1.0)
+        step = trainer.state["step"] + 1
+        return {"reconstruction": 1.0 if step <= 100 else 0.1 if step <= 150 else 5.0}
+
+    trainer.tokenizer_step = scripted_step
+    trainer.run()
+    # Looks every 25 steps from step 50: the smoothed loss is lowest at the look at step 150.
+    kept = 150 if keep_best else 200
+    torch.testing.assert_close(next(trainer.tokenizer.parameters()), start + kept)
+    if keep_best:
+        record = trainer.report["tokenizer_kept"]
+        assert (record["step"], record["last_step"]) == (150, 200)
+        assert record["reconstruction"] < 0.5 < record["last_reconstruction"]
+    else:
+        assert trainer.report["tokenizer_kept"] is None
+
+
+def test_checkpoint_carries_the_tokenizer_phases_best_weights(demos, tmp_path):
+    trainer = Trainer(DemoData(demos), tmp_path, _config(), progress=False)
+    weights = {k: torch.full_like(v, 0.5) for k, v in trainer.tokenizer.state_dict().items()}
+    trainer.best_tokenizer = {"step": 75, "reconstruction": 0.02, "weights": weights}
+    trainer.save_checkpoint()
+    resumed = Trainer(DemoData(demos), tmp_path, _config(), progress=False)
+    assert resumed.load_checkpoint()
+    assert (resumed.best_tokenizer["step"], resumed.best_tokenizer["reconstruction"]) == (75, 0.02)
+    for key, value in resumed.best_tokenizer["weights"].items():
+        torch.testing.assert_close(value, weights[key])
+
+
 def test_checkpoint_resume_continues_the_step_count(demos, tmp_path):
     cfg = _config(teacher=True)
     first = Trainer(DemoData(demos), tmp_path, cfg, progress=False)
@@ -416,11 +454,13 @@ def test_sft_cli_options_reach_the_run_and_bad_model_overrides_fail_before_demos
     out = tmp_path / "run"
     overrides = ["--model", "dead_code_threshold=0", "--model", "codebook='per_scale'"]
     assert main([*common, "--out", str(out), *overrides, "--lr-schedule", "cosine", "--instructions", "mixed",
-                 "--wm-weight", "0.25", "--act-weight", "2", "--noise-prob", "0.5", "--noise-scale", "0.3"]) == 0
+                 "--wm-weight", "0.25", "--act-weight", "2", "--noise-prob", "0.5", "--noise-scale", "0.3",
+                 "--tokenizer-last"]) == 0
     config = json.loads((out / "history.json").read_text())["config"]
     assert config["model_overrides"] == {"dead_code_threshold": 0, "codebook": "per_scale"}
     assert config["lr_schedule"] == "cosine"
     assert (config["wm_weight"], config["act_weight"]) == (0.25, 2.0)
+    assert config["tokenizer_keep_best"] is False
     spec = json.loads((out / "demos" / "manifest.json").read_text())["spec"]
     assert (spec["instructions"], spec["noise_prob"], spec["noise_scale"]) == ("mixed", 0.5, 0.3)
     model = PPO.load(out / MODEL_ZIP, device="cpu")

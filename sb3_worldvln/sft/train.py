@@ -3,7 +3,7 @@
 Phases, each with a wall-clock budget (a share of ``minutes``) and optionally a step limit:
 
 1. ``tokenizer``: the video tokenizer on demonstration clips (reconstruction + commitment +
-   codebook losses), then frozen.
+   codebook losses), then frozen at its best smoothed reconstruction (``tokenizer_keep_best``).
 2. ``cache``: every demonstration video encoded once (:class:`~sb3_worldvln.sft.data.TokenCache`), so
    the later phases never run the image encoder.
 3. ``teacher`` (on by default, the paper's appendix): a :class:`VideoActionTeacher` on raw frames ->
@@ -48,6 +48,7 @@ PHASES = ("tokenizer", "cache", "teacher", "align", "main")
 DECODER_LATENTS = ("gt", "predicted", "both")
 LR_SCHEDULES = ("constant", "cosine")
 CHECKPOINT = "checkpoint.pt"
+TOKENIZER_BEST_EVERY = 25  # steps between looks at the smoothed reconstruction; the first at step 50
 MODEL_ZIP = "model.zip"
 
 
@@ -64,6 +65,11 @@ class SFTConfig:
     :param max_steps: optional step limit per phase name (tests; a phase stops at whichever comes first).
     :param batch_size: samples per step of the teacher, alignment and main phases.
     :param tokenizer_batch_size: clips of K + 1 frames per tokenizer step.
+    :param tokenizer_keep_best: freeze the tokenizer at the weights of its lowest smoothed reconstruction
+        loss (about the last 50 steps, looked at every ``TOKENIZER_BEST_EVERY`` steps), not where the
+        phase's clock stops it. The quantiser's training has spikes (reconstruction 0.016 -> 0.046 in
+        a 12,000-episode run's last 130 steps, codebook losses 30x up), and a phase that ends in one
+        freezes a tokenizer no better than the mean colour for every later phase.
     :param tokenizer_lr: AdamW learning rate of the tokenizer phase. Every later phase sees the world only
         through its tokens, so short budgets live or die by it: at 5e-4 a 45 s phase left the
         reconstruction no better than the mean colour (MSE 0.045); 3e-3 with 16 clips reached 0.015 in 75 s.
@@ -99,6 +105,7 @@ class SFTConfig:
     max_steps: dict = field(default_factory=dict)
     batch_size: int = 32
     tokenizer_batch_size: int = 16
+    tokenizer_keep_best: bool = True
     tokenizer_lr: float = 3e-3
     lr: float = 2e-3
     lr_schedule: str = "constant"
@@ -209,6 +216,8 @@ class Trainer:
         self.state = {"phase": PHASES[0], "step": 0, "elapsed": 0.0, "total_steps": 0, "samples": 0,
                       "train_seconds": 0.0, "history": [], "phase_stats": {}}
         self.optimizers: dict[str, torch.optim.Optimizer] = {}
+        # The tokenizer phase's best weights so far: {"step", "reconstruction" (smoothed), "weights"}.
+        self.best_tokenizer: dict | None = None
         self.cache: TokenCache | None = None
         self.perturbed_rows: torch.Tensor | None = None  # (N_lat,) bool, set with the cache
         self.writer = None
@@ -236,6 +245,7 @@ class Trainer:
             "policy": self.policy.state_dict(),
             "teacher": self.teacher.state_dict(),
             "optimizers": {k: o.state_dict() for k, o in self.optimizers.items()},
+            "best_tokenizer": self.best_tokenizer,
             "rng": self.rng.bit_generator.state,
             "torch_rng": torch.get_rng_state(),
         }
@@ -253,6 +263,7 @@ class Trainer:
         self.state = payload["state"]
         self.policy.load_state_dict(payload["policy"])
         self.teacher.load_state_dict(payload["teacher"])
+        self.best_tokenizer = payload.get("best_tokenizer")  # absent from checkpoints of older versions
         for name, opt_state in payload["optimizers"].items():
             self._optimizer(name).load_state_dict(opt_state)
         self.rng.bit_generator.state = payload["rng"]
@@ -348,9 +359,26 @@ class Trainer:
         self.tokenizer.requires_grad_(True)
         try:
             batch = self.config.tokenizer_batch_size
-            self._loop("tokenizer", lambda: self.tokenizer_step(self._sample(batch, labelled=False)), batch)
+            self._loop("tokenizer", lambda: self.tokenizer_step(self._sample(batch, labelled=False)), batch,
+                       self._track_best_tokenizer if self.config.tokenizer_keep_best else None)
         finally:
             self.tokenizer.requires_grad_(False)  # frozen from here on, as the paper freezes its VAE
+        if self.best_tokenizer is not None:
+            self.tokenizer.load_state_dict(self.best_tokenizer["weights"])
+            self.state["tokenizer_kept"] = {
+                "step": self.best_tokenizer["step"], "reconstruction": self.best_tokenizer["reconstruction"],
+                "last_step": self.state["step"],
+                "last_reconstruction": self.state["loss_ema"]["tokenizer"]["reconstruction"]}
+            self.best_tokenizer = None  # its weights are the tokenizer's now; checkpoints need not carry them
+
+    def _track_best_tokenizer(self) -> None:
+        step = self.state["step"]
+        if step < 2 * TOKENIZER_BEST_EVERY or step % TOKENIZER_BEST_EVERY:
+            return
+        smoothed = self.state["loss_ema"]["tokenizer"]["reconstruction"]
+        if self.best_tokenizer is None or smoothed < self.best_tokenizer["reconstruction"]:
+            weights = {k: v.detach().clone() for k, v in self.tokenizer.state_dict().items()}
+            self.best_tokenizer = {"step": step, "reconstruction": smoothed, "weights": weights}
 
     def _cache_path(self) -> str:
         return os.path.join(self.out_dir, "tokens.npz")
@@ -524,6 +552,7 @@ class Trainer:
                                    if main.get("seconds") else None),
             "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
             "final_losses": self.state.get("loss_ema", {}),
+            "tokenizer_kept": self.state.get("tokenizer_kept"),
             "history": self.state["history"],
             "snapshots": self.state.get("snapshots", []),
         }
