@@ -67,9 +67,10 @@ class SFTConfig:
     :param tokenizer_batch_size: clips of K + 1 frames per tokenizer step.
     :param tokenizer_keep_best: freeze the tokenizer at the weights of its lowest smoothed reconstruction
         loss (about the last 50 steps, looked at every ``TOKENIZER_BEST_EVERY`` steps), not where the
-        phase's clock stops it. The quantiser's training has spikes (reconstruction 0.016 -> 0.046 in
-        a 12,000-episode run's last 130 steps, codebook losses 30x up), and a phase that ends in one
-        freezes a tokenizer no better than the mean colour for every later phase.
+        phase's clock stops it. The quantiser's training has spikes: in a 12,000-episode run the
+        reconstruction rose from 0.016 (step 810) to 0.04 by the phase's end at step 1093 and the
+        codebook loss from 0.001 to 0.25, and a phase that ends in one freezes a tokenizer no better
+        than the mean colour for every later phase.
     :param tokenizer_lr: AdamW learning rate of the tokenizer phase. Every later phase sees the world only
         through its tokens, so short budgets live or die by it: at 5e-4 a 45 s phase left the
         reconstruction no better than the mean colour (MSE 0.045); 3e-3 with 16 clips reached 0.015 in 75 s.
