@@ -188,8 +188,11 @@ def balanced_order(suite: str, split: str) -> list[int]:
 
 
 def _record(info: dict, group_key: str) -> dict:
+    """One episode's record: ids, instruction, metrics, and the final and reference end poses
+    ``(x, y, z, yaw)`` in the start frame (metres, radians)."""
     return {"episode_id": info["episode_id"], group_key: info[group_key],
-            "instruction": info["instruction_text"], **info["metrics"]}
+            "instruction": info["instruction_text"], **info["metrics"],
+            "final_pose": info["trajectory"][-1].tolist(), "reference_end_pose": info["reference"][-1].tolist()}
 
 
 # ------------------------------------------------------------------------------------------ tables

@@ -28,6 +28,13 @@ def test_oracle_hover_random_on_a_subset():
         assert set(stats) >= {"n", "sr", "ne", "ndtw"}
     # NE of hover is the mean start-to-goal distance, which is what the oracle travels in the end.
     assert s_hover["ne"] == pytest.approx(np.mean([r["ne"] for r in hover.episodes]))
+    # Records carry the end poses (start frame): hover never leaves the origin, the oracle ends where
+    # its reference ends, and NE is the distance between the two ends for hover.
+    for r in hover.episodes:
+        assert r["final_pose"] == [0.0, 0.0, 0.0, 0.0]
+        assert np.linalg.norm(r["reference_end_pose"][:3]) == pytest.approx(r["ne"], abs=0.3)
+    for r in oracle.episodes:
+        np.testing.assert_allclose(r["final_pose"], r["reference_end_pose"], atol=1e-4)
 
 
 def test_indoor_summary_uses_difficulties_and_weighted_ndtw():
