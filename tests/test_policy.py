@@ -243,7 +243,7 @@ def test_grpo_and_policy_zips_keep_their_sizes_when_the_preset_changes(tmp_path,
 def test_ppo_trains_and_save_load_predicts_identically(tmp_path):
     env = make_vec_env(FakeWorldVLNEnv, n_envs=2, seed=0)
     model = PPO(WorldVLNPolicy, env, n_steps=8, batch_size=8, n_epochs=1, seed=0,
-                policy_kwargs={"preset": "tiny", "wm_layers": 1})
+                policy_kwargs={"preset": "tiny", "wm_layers": 1, "number_embedding": True})
     before = [p.detach().clone() for p in model.policy.action_decoder.parameters()]
     model.learn(16)
     after = list(model.policy.action_decoder.parameters())
@@ -253,6 +253,7 @@ def test_ppo_trains_and_save_load_predicts_identically(tmp_path):
     model.save(tmp_path / "m.zip")
     loaded = PPO.load(tmp_path / "m.zip", env=env)
     a2, _ = loaded.predict(obs, deterministic=True)
+    assert loaded.policy.config.number_embedding and loaded.policy.extractor.text_encoder.number is not None
     assert a1.shape == (2, 8, 4)
     np.testing.assert_allclose(a1, a2, atol=1e-6)
     # The policy alone round-trips too (SB3's policy.save uses _get_constructor_parameters).

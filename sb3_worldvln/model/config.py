@@ -48,6 +48,11 @@ class WorldVLNConfig:
     Text encoder:
 
     :param text_width, text_layers, text_heads: width, transformer layers and heads.
+    :param number_embedding: add an embedding of each number's value to its digit tokens (see
+        :func:`~sb3_worldvln.model.text.number_values`). Instructions spell magnitudes digit by digit,
+        and without it a stage-1 policy rotated about the same angle whatever the number said.
+    :param first_digit_id, decimal_point_id: the instruction tokenizer's ids of digit 0 (digits 0-9 are
+        consecutive from it) and of a decimal point; the defaults are ``sb3_worldvln.envs.text``'s.
 
     World model:
 
@@ -102,6 +107,9 @@ class WorldVLNConfig:
     text_width: int = 128
     text_layers: int = 2
     text_heads: int = 4
+    number_embedding: bool = False
+    first_digit_id: int = 2
+    decimal_point_id: int = 12
 
     wm_width: int = 128
     wm_layers: int = 4
@@ -147,6 +155,11 @@ class WorldVLNConfig:
         _check_int("instruction_len", self.instruction_len, 1, 4096)
         _check_int("vocab_size", self.vocab_size, 2, 1 << 24)
         _check_int("state_dim", self.state_dim, 0, 1024)
+        _check_int("first_digit_id", self.first_digit_id, 1, self.vocab_size - 10)
+        _check_int("decimal_point_id", self.decimal_point_id, 1, self.vocab_size - 1)
+        if self.first_digit_id <= self.decimal_point_id < self.first_digit_id + 10:
+            raise ValueError(f"decimal_point_id={self.decimal_point_id} is one of the digit ids "
+                             f"{self.first_digit_id}..{self.first_digit_id + 9}")
         _check_int("tokenizer_channels", self.tokenizer_channels, 1, 1024)
         _check_int("latent_dim", self.latent_dim, 1, 1024)
         _check_int("codebook_size", self.codebook_size, 2, 1 << 20)
