@@ -361,6 +361,58 @@ def test_codebook_benchmark_reports_every_variant_and_scale(demos, tmp_path):
     assert record["model"].endswith(MODEL_ZIP) and record["codebook_size"] == 32 and len(record["scales"]) == 4
 
 
+def _number_reading():
+    import importlib.util
+
+    path = os.path.join(os.path.dirname(__file__), os.pardir, "benchmarks", "number_reading.py")
+    spec = importlib.util.spec_from_file_location("number_reading", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_number_reading_subset_keeps_the_classes_episodes_exactly(demos, tmp_path):
+    bench = _number_reading()
+    source = DemoData(demos)
+    classes = sorted(set(source.categories))[:2]
+    manifest = bench.subset_demos(str(demos), str(tmp_path / "sub"), classes)
+    subset = DemoData(tmp_path / "sub")
+    kept = [e for e in range(len(source.episode_ids)) if source.categories[e] in classes]
+    assert list(subset.episode_ids) == [source.episode_ids[e] for e in kept]
+    assert manifest["episodes"] == len(kept) and manifest["samples"] == len(subset)
+    assert manifest["subset"]["classes"] == classes and manifest["spec"] == json.loads(
+        (demos / "manifest.json").read_text())["spec"]
+    # Each kept sample: same label, instruction and observation frames as in the source.
+    rows = np.flatnonzero(np.isin(source.sample_episode, kept))
+    np.testing.assert_array_equal(subset.expert_action, source.expert_action[rows])
+    np.testing.assert_array_equal(subset.instruction, source.instruction[rows])
+    np.testing.assert_array_equal(subset.segment_frames(np.arange(len(subset))), source.segment_frames(rows))
+    with pytest.raises(ValueError, match="no episode of the classes"):
+        bench.subset_demos(str(demos), str(tmp_path / "none"), ["no_such_class"])
+
+
+def test_number_reading_rotation_fit_by_hand():
+    fit = _number_reading().rotation_fit(np.array([60.0, -90.0]), np.array([75.0, -75.0]))
+    # slope = (60 * 75 + 90 * 75) / (60^2 + 90^2) = 11250 / 11700; errors 15 and 15 degrees.
+    assert fit["slope"] == pytest.approx(11250 / 11700)
+    assert fit["mean_abs_error_deg"] == pytest.approx(15.0)
+    # A policy that turns the same angle whatever it is told has slope far below 1 on spread angles.
+    assert _number_reading().rotation_fit(np.array([30.0, 180.0]), np.array([77.0, 77.0]))["slope"] < 0.6
+
+
+def test_number_reading_eval_reports_classes_and_rotate_fit(demos, tmp_path):
+    Trainer(DemoData(demos), tmp_path, _config(), progress=False).run()
+    out = tmp_path / "numbers.json"
+    script = os.path.join(os.path.dirname(__file__), os.pardir, "benchmarks", "number_reading.py")
+    subprocess.run([sys.executable, script, "eval", "--models", str(tmp_path / MODEL_ZIP), "--classes", "rotate",
+                    "--json", str(out), "--markdown", str(tmp_path / "numbers.md")], check=True, capture_output=True)
+    (record,) = json.loads(out.read_text())
+    assert record["classes"]["rotate"]["episodes"] == 15
+    assert set(record["classes"]["rotate"]) == {"episodes", "success", "position_ok", "yaw_ok"}
+    assert np.isfinite(record["rotate_fit"]["slope"]) and record["rotate_fit"]["mean_abs_error_deg"] >= 0
+    assert "| rotate SR / pos / yaw |" in (tmp_path / "numbers.md").read_text()
+
+
 def test_saved_zip_loads_in_ppo_and_starts_grpo_and_predicts_the_same(demos, tmp_path):
     trainer = Trainer(DemoData(demos), tmp_path, _config(final_eval_episodes=2), progress=False)
     model = trainer.run()
