@@ -76,6 +76,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--tokenizer-last", action="store_true",
                         help="freeze the tokenizer where its phase ends, not at its best smoothed "
                              "reconstruction (the behaviour of runs before tokenizer_keep_best)")
+    parser.add_argument("--tokenizer-from", default=None, metavar="ZIP",
+                        help="freeze this model zip's tokenizer instead of training one (the tokenizer "
+                             "phase is skipped; for A/B runs that should read the same tokens)")
     parser.add_argument("--eval-every", type=float, default=0.0,
                         help="validation SR every N minutes of the main phase (no policy exists before it; 0: never)")
     parser.add_argument("--eval-episodes", type=int, default=40, help="episodes per periodic validation")
@@ -98,9 +101,16 @@ def run(args: argparse.Namespace) -> int:
 
     overrides = dict(args.model)
     try:  # the demonstrations take minutes: a bad override must fail before them, not after
-        make_config(args.preset, **{"height": args.height, "width": args.width, **overrides})
+        model_config = make_config(args.preset, **{"height": args.height, "width": args.width, **overrides})
     except (ValueError, TypeError) as error:
         raise SystemExit(f"sb3-worldvln sft: error: --model: {error}") from None
+    if args.tokenizer_from is not None:  # a zip that does not fit fails before the demonstrations too
+        from sb3_worldvln.sft.train import tokenizer_weights
+
+        try:
+            tokenizer_weights(args.tokenizer_from, model_config)
+        except (OSError, ValueError) as error:
+            raise SystemExit(f"sb3-worldvln sft: error: --tokenizer-from: {error}") from None
     demos = args.demos or os.path.join(args.out, "demos")
     manifest = collect_demonstrations(args.suite, demos, args.episodes, seed=args.seed, n_envs=args.n_envs,
                                       noise_prob=args.noise_prob, noise_scale=args.noise_scale,
@@ -111,7 +121,7 @@ def run(args: argparse.Namespace) -> int:
         lr_schedule=args.lr_schedule, lr_final_ratio=args.lr_final_ratio,
         wm_weight=args.wm_weight, act_weight=args.act_weight,
         decoder_latents=args.decoder_latents, predicted_grad=not args.no_predicted_grad, teacher=not args.no_teacher,
-        tokenizer_keep_best=not args.tokenizer_last,
+        tokenizer_keep_best=not args.tokenizer_last, tokenizer_from=args.tokenizer_from,
         eval_every_minutes=args.eval_every, eval_episodes=args.eval_episodes, final_eval_episodes=args.final_eval,
         checkpoint_minutes=args.checkpoint_minutes, snapshot_minutes=tuple(args.snapshot_minutes),
         tokenizer_share=args.tokenizer_share, teacher_share=args.teacher_share, align_share=args.align_share,

@@ -263,6 +263,44 @@ def test_checkpoint_carries_the_tokenizer_phases_best_weights(demos, tmp_path):
         torch.testing.assert_close(value, weights[key])
 
 
+def test_tokenizer_from_freezes_another_runs_tokenizer_and_reads_its_tokens(demos, tmp_path):
+    source = Trainer(DemoData(demos), tmp_path / "source", _config(max_steps=dict(tokenizer=3, main=0)),
+                     progress=False)
+    source.run()
+    expected = source.tokenizer.state_dict()
+    borrower = Trainer(DemoData(demos), tmp_path / "borrower",
+                       _config(seed=1, tokenizer_from=tmp_path / "source" / MODEL_ZIP,
+                               max_steps=dict(tokenizer=3, main=1)), progress=False)
+    assert not torch.equal(next(iter(borrower.tokenizer.state_dict().values())), next(iter(expected.values())))
+    borrower.run()
+    for key, value in borrower.tokenizer.state_dict().items():
+        torch.testing.assert_close(value, expected[key], rtol=0, atol=0)
+    assert borrower.state["phase_stats"]["tokenizer"] == {"steps": 0, "seconds": 0.0}
+    assert not any(p.requires_grad for p in borrower.tokenizer.parameters())
+    with np.load(tmp_path / "source" / "tokens.npz") as a, np.load(tmp_path / "borrower" / "tokens.npz") as b:
+        assert sorted(a.files) == sorted(b.files)
+        for key in a.files:
+            np.testing.assert_array_equal(a[key], b[key])
+
+
+def test_tokenizer_from_refuses_a_tokenizer_built_otherwise(demos, tmp_path):
+    from sb3_worldvln.cli import main
+
+    Trainer(DemoData(demos), tmp_path / "source", _config(model_overrides={"codebook_size": 16},
+                                                          max_steps=dict(tokenizer=1, main=0)), progress=False).run()
+    borrower = Trainer(DemoData(demos), tmp_path / "borrower",
+                       _config(tokenizer_from=tmp_path / "source" / MODEL_ZIP), progress=False)
+    with pytest.raises(ValueError, match=r"codebook_size=16 \(this run: 32\)"):
+        borrower.run()
+    # The command refuses it (and a missing zip) before it collects any demonstration.
+    common = ["sft", "--episodes", "2", "--n-envs", "2", "--height", "32", "--width", "32", "--preset", "tiny",
+              "--minutes", "0.01", "--final-eval", "0"]
+    for source in (tmp_path / "source" / MODEL_ZIP, tmp_path / "missing.zip"):
+        with pytest.raises(SystemExit, match="--tokenizer-from"):
+            main([*common, "--out", str(tmp_path / "refused"), "--tokenizer-from", str(source)])
+        assert not (tmp_path / "refused").exists()
+
+
 def test_checkpoint_resume_continues_the_step_count(demos, tmp_path):
     cfg = _config(teacher=True)
     first = Trainer(DemoData(demos), tmp_path, cfg, progress=False)
@@ -457,6 +495,7 @@ def test_sft_command_collects_trains_and_reports_val_sr(tmp_path, capsys):
         (dict(snapshot_minutes=(0,)), "snapshot_minutes=\\(0.0,\\) must be positive"),
         (dict(lr_schedule="linear"), "lr_schedule='linear' is not valid; choose one of"),
         (dict(lr_final_ratio=1.5), "lr_final_ratio=1.5 is out of range"),
+        (dict(tokenizer_from="no/such.zip"), "tokenizer_from='no/such.zip' is not a file"),
     ],
 )
 def test_config_errors_name_the_bad_value(kwargs, message):

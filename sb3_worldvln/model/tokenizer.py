@@ -169,6 +169,21 @@ class MultiScaleQuantizer(nn.Module):
         return inputs
 
 
+# The config fields a tokenizer's weights and tokens depend on. Two configs equal on these can share one
+# tokenizer (``VideoTokenizer.load_state_dict`` alone would accept some that differ, e.g. other scales
+# with a shared codebook, and then produce tokens of another grid). The quantiser's training-only
+# fields (commitment weight, dead-code threshold) are left out: they do not change a frozen tokenizer.
+TOKENIZER_FIELDS = ("height", "width", "spatial_downsample", "temporal_downsample", "tokenizer_channels",
+                    "latent_dim", "codebook", "codebook_size", "scales")
+
+
+def tokenizer_differences(a: WorldVLNConfig, b: WorldVLNConfig) -> dict[str, tuple]:
+    """``{field: (a's value, b's value)}`` for the :data:`TOKENIZER_FIELDS` on which ``a`` and ``b``
+    differ; empty if a tokenizer of one fits the other."""
+    return {name: (getattr(a, name), getattr(b, name)) for name in TOKENIZER_FIELDS
+            if getattr(a, name) != getattr(b, name)}
+
+
 def _stage_channels(config: WorldVLNConfig) -> list[int]:
     stages = config.spatial_downsample.bit_length() - 1
     return [config.tokenizer_channels * min(2**i, 4) for i in range(stages)]

@@ -3,7 +3,8 @@
 Phases, each with a wall-clock budget (a share of ``minutes``) and optionally a step limit:
 
 1. ``tokenizer``: the video tokenizer on demonstration clips (reconstruction + commitment +
-   codebook losses), then frozen at its best smoothed reconstruction (``tokenizer_keep_best``).
+   codebook losses), then frozen at its best smoothed reconstruction (``tokenizer_keep_best``); or
+   another model's tokenizer, loaded and frozen (``tokenizer_from``).
 2. ``cache``: every demonstration video encoded once (:class:`~sb3_worldvln.sft.data.TokenCache`), so
    the later phases never run the image encoder.
 3. ``teacher`` (on by default, the paper's appendix): a :class:`VideoActionTeacher` on raw frames ->
@@ -41,6 +42,8 @@ from torch import nn
 
 from sb3_worldvln.io import atomic_write_bytes, atomic_write_text
 from sb3_worldvln.model.action_decoder import VideoActionTeacher, alignment_loss
+from sb3_worldvln.model.config import WorldVLNConfig
+from sb3_worldvln.model.tokenizer import tokenizer_differences
 from sb3_worldvln.model.world_model import token_loss
 from sb3_worldvln.sft.data import DemoData, TokenCache
 
@@ -71,6 +74,12 @@ class SFTConfig:
         reconstruction rose from 0.016 (step 810) to 0.04 by the phase's end at step 1093 and the
         codebook loss from 0.001 to 0.25, and a phase that ends in one freezes a tokenizer no better
         than the mean colour for every later phase.
+    :param tokenizer_from: a model zip (saved by ``sft``, GRPO or PPO) whose tokenizer this run freezes
+        instead of training its own: the tokenizer phase takes no step and no time. Its share of
+        ``minutes`` is not handed to the main phase (pass ``tokenizer_share=0`` for that), so the main
+        phase's budget is the one a run that trains its tokenizer gets. For A/B runs: both arms read the
+        same tokens, so a quantiser loss spike in one arm's tokenizer phase cannot decide the comparison.
+        The zip's tokenizer must be built as this run's (:data:`TOKENIZER_FIELDS`).
     :param tokenizer_lr: AdamW learning rate of the tokenizer phase. Every later phase sees the world only
         through its tokens, so short budgets live or die by it: at 5e-4 a 45 s phase left the
         reconstruction no better than the mean colour (MSE 0.045); 3e-3 with 16 clips reached 0.015 in 75 s.
@@ -107,6 +116,7 @@ class SFTConfig:
     batch_size: int = 32
     tokenizer_batch_size: int = 16
     tokenizer_keep_best: bool = True
+    tokenizer_from: str | None = None
     tokenizer_lr: float = 3e-3
     lr: float = 2e-3
     lr_schedule: str = "constant"
@@ -155,6 +165,10 @@ class SFTConfig:
         marks = self.snapshot_minutes = tuple(float(m) for m in self.snapshot_minutes)
         if any(not m > 0 for m in marks) or list(marks) != sorted(set(marks)):
             raise ValueError(f"snapshot_minutes={self.snapshot_minutes} must be positive and strictly increasing")
+        if self.tokenizer_from is not None:
+            self.tokenizer_from = os.fspath(self.tokenizer_from)
+            if not os.path.isfile(self.tokenizer_from):
+                raise ValueError(f"tokenizer_from={self.tokenizer_from!r} is not a file; pass a model zip")
         for name in ("eval_episodes", "final_eval_episodes"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name}={getattr(self, name)} must be >= 0")
@@ -190,6 +204,23 @@ def build_model(env_config: dict, preset: str, model_overrides: dict | None = No
                 policy_kwargs=dict(preset=preset, **(model_overrides or {})))
     model.policy_kwargs = {**model.policy_kwargs, **model.policy.resolved_kwargs()}  # a self-contained zip
     return model
+
+
+def tokenizer_weights(path: str, config: WorldVLNConfig) -> dict[str, torch.Tensor]:
+    """The tokenizer state dict of the model zip at ``path`` (any zip :func:`load_model` reads).
+
+    :param config: the model the tokenizer is for.
+    :raises ValueError: if the zip's tokenizer was built with other :data:`TOKENIZER_FIELDS`.
+    """
+    from sb3_worldvln.checkpoints import load_model
+
+    source = load_model(path).policy
+    differences = tokenizer_differences(source.config, config)
+    if differences:
+        listed = ", ".join(f"{name}={theirs!r} (this run: {ours!r})" for name, (theirs, ours) in differences.items())
+        raise ValueError(f"tokenizer_from={path!r}: its tokenizer was built with {listed}; "
+                         "its tokenizer fits only a model built with the same values")
+    return source.extractor.tokenizer.state_dict()
 
 
 class Trainer:
@@ -357,6 +388,10 @@ class Trainer:
 
     # ---------------------------------------------------------------------------------- phases
     def _phase_tokenizer(self) -> None:
+        if self.config.tokenizer_from is not None:
+            self.tokenizer.load_state_dict(tokenizer_weights(self.config.tokenizer_from, self.mconfig))
+            self.tokenizer.requires_grad_(False)
+            return
         self.tokenizer.requires_grad_(True)
         try:
             batch = self.config.tokenizer_batch_size
