@@ -11,6 +11,7 @@ from dataclasses import asdict, dataclass, fields, replace
 
 ACTION_HEADS = ("categorical", "gaussian")
 QUANTIZER_CODEBOOKS = ("shared", "per_scale")
+DEAD_CODE_POOLS = ("finest", "all")
 
 
 @dataclass
@@ -42,8 +43,11 @@ class WorldVLNConfig:
     :param commitment_weight: beta of the commitment loss.
     :param dead_code_threshold: while the tokenizer trains, a code whose share of the assignments
         (moving average) falls below this fraction of the uniform share 1 / ``codebook_size`` is
-        restarted at a residual vector of the current batch (0 disables). Without restarts the
-        codebook collapsed to a handful of codes (see README).
+        restarted at a residual vector of the current batch's finest scale (0 disables). Without
+        restarts the codebook collapsed to a handful of codes (see README).
+    :param dead_code_pool: where a dead code restarts: ``"finest"`` (on a residual of the finest scale
+        that uses its codebook) or ``"all"`` (of any scale, the behaviour before; a code restarted on a
+        coarse residual could collapse the whole tokenizer, see ``MultiScaleQuantizer``). Training only.
 
     Text encoder:
 
@@ -103,6 +107,7 @@ class WorldVLNConfig:
     scales: tuple[int, ...] | None = None
     commitment_weight: float = 0.25
     dead_code_threshold: float = 0.1
+    dead_code_pool: str = "finest"
 
     text_width: int = 128
     text_layers: int = 2
@@ -179,6 +184,8 @@ class WorldVLNConfig:
             )
         if not self.commitment_weight >= 0:
             raise ValueError(f"commitment_weight={self.commitment_weight} must be >= 0")
+        if self.dead_code_pool not in DEAD_CODE_POOLS:
+            raise ValueError(f"dead_code_pool={self.dead_code_pool!r} is not valid; choose one of {DEAD_CODE_POOLS}")
         if not 0 <= self.dead_code_threshold < 1:
             raise ValueError(f"dead_code_threshold={self.dead_code_threshold} must be in [0, 1)")
         for prefix in ("text", "wm", "decoder"):

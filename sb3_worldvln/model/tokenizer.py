@@ -10,8 +10,8 @@ code, and the code map is upsampled (bilinear) back to (h, w) and added to ``f_h
 are ``(B, T_lat, rows_s, cols_s)`` int64 code ids; ``embed`` sums their upsampled code vectors.
 
 While the tokenizer trains, codes that stop winning assignments are restarted on residual vectors of
-the batch (``dead_code_threshold``): codes only move when chosen, so without restarts most of the
-codebook never left its random initialisation and the latents used a handful of codes.
+the batch's finest scale (``dead_code_threshold``): codes only move when chosen, so without restarts
+most of the codebook never left its random initialisation and the latents used a handful of codes.
 """
 
 from __future__ import annotations
@@ -44,7 +44,12 @@ class MultiScaleQuantizer(nn.Module):
 
     # Code usage is a moving average over about 1 / (1 - USAGE_DECAY) = 100 training steps. Dead codes
     # are looked for every RESTART_EVERY steps; a restarted code starts again at the uniform share, so
-    # it has a couple of hundred steps to win assignments before it can count as dead again.
+    # it has a couple of hundred steps to win assignments before it can count as dead again. By default
+    # (``dead_code_pool="finest"``) a dead code restarts on a residual of the finest scale that uses its
+    # codebook, never of a coarser one: coarse residuals hold the bulk of the latent (norm about 20
+    # against 1 at the finest scale of `small`), so a code restarted on one takes over its scale at once
+    # and shifts every finer residual. In a 64x64 run one such restart began a collapse of the whole
+    # tokenizer (reconstruction back to the mean colour, codebook loss up 1,000-fold) within 15 steps.
     USAGE_DECAY = 0.99
     RESTART_EVERY = 25
 
@@ -54,6 +59,7 @@ class MultiScaleQuantizer(nn.Module):
         self.latent_size = (config.latent_height, config.latent_width)
         self.beta = config.commitment_weight
         self.dead_code_threshold = config.dead_code_threshold
+        self.dead_code_pool = config.dead_code_pool
         n_books = 1 if config.codebook == "shared" else len(self.grids)
         self.codebooks = nn.Parameter(torch.randn(n_books, config.codebook_size, config.latent_dim) * 0.5)
         # Training statistics only, not saved: zips and checkpoints keep their keys. After a resume the
@@ -116,8 +122,8 @@ class MultiScaleQuantizer(nn.Module):
     @torch.no_grad()
     def _track_usage(self, tokens: list[torch.Tensor], residuals: list[torch.Tensor]) -> None:
         """Update the usage averages with this batch's assignments and, every ``RESTART_EVERY`` steps,
-        move dead codes onto residual vectors the batch quantised with their codebook (so a restarted
-        code starts where real inputs are, not at its random initialisation).
+        move dead codes onto residual vectors the batch quantised with their codebook at its finest
+        scale (so a restarted code starts where real inputs are, not at its random initialisation).
 
         :param tokens: per scale (N, rows_s, cols_s) ids, as :meth:`quantize` assigned them.
         :param residuals: per scale (N * rows_s * cols_s, C), the vectors those ids quantised.
@@ -128,7 +134,10 @@ class MultiScaleQuantizer(nn.Module):
         for s, (ids, flat) in enumerate(zip(tokens, residuals)):
             b = self.book_index(s)
             counts[b] += torch.bincount(ids.flatten(), minlength=size).to(counts.dtype)
-            pools[b].append(flat)
+            if self.dead_code_pool == "finest":
+                pools[b] = [flat]  # scales go coarse to fine: the one kept last is the finest
+            else:
+                pools[b].append(flat)
         used = counts.sum(1, keepdim=True) > 0
         share = counts / counts.sum(1, keepdim=True).clamp_min(1)
         decay = self.USAGE_DECAY

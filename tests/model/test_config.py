@@ -43,6 +43,7 @@ def test_unknown_preset():
         (dict(action_head="beta"), "action_head='beta'"),
         (dict(dropout=1.0), "dropout=1.0 is out of range"),
         (dict(wm_layers=0), "wm_layers=0 is out of range; valid: 1 to 256"),
+        (dict(dead_code_pool="coarse"), "dead_code_pool='coarse' is not valid; choose one of"),
     ],
 )
 def test_validation_names_the_field_and_range(overrides, message):

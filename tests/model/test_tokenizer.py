@@ -94,9 +94,9 @@ def _codes_in_use(quantizer, z: torch.Tensor) -> list[int]:
         return [len(ids.unique()) for ids in quantizer.quantize(z).tokens]
 
 
-def _collapsed_quantizer(threshold: float):
+def _collapsed_quantizer(threshold: float, pool: str = "finest"):
     """A quantizer whose codes all start far from the data, so one code wins every assignment."""
-    quantizer = VideoTokenizer(_config(dead_code_threshold=threshold, codebook_size=32)).quantizer
+    quantizer = VideoTokenizer(_config(dead_code_threshold=threshold, codebook_size=32, dead_code_pool=pool)).quantizer
     with torch.no_grad():
         quantizer.codebooks.mul_(0.01).add_(5.0)
     return quantizer
@@ -117,6 +117,35 @@ def test_dead_codes_are_restarted_on_batch_residuals():
     assert max(in_use[0.0]) <= 2, in_use  # without restarts the far-away codes stay collapsed
     assert in_use[0.1][-1] >= 16, in_use  # restarted codes are real residuals: most get used
     assert sum(in_use[0.1]) > 4 * sum(in_use[0.0]), in_use
+
+
+@pytest.mark.parametrize("pool", ["finest", "all"])
+def test_shared_codebook_restarts_dead_codes_on_the_finest_scales_residuals(pool):
+    # A code restarted on a coarse residual (which holds the bulk of the latent) takes over that scale's
+    # assignments at once and shifts every finer residual: in a 64x64 run one such restart started a
+    # collapse of the whole tokenizer within 15 steps. dead_code_pool="all" is the old behaviour.
+    torch.manual_seed(0)
+    quantizer = _collapsed_quantizer(0.1, pool)
+    assert quantizer.codebooks.shape[0] == 1 and quantizer.num_scales == 3
+    quantizer.train()
+    for _ in range(quantizer.RESTART_EVERY - 1):
+        quantizer.quantize(torch.randn(16, 8, *quantizer.latent_size))
+    z = torch.randn(16, 8, *quantizer.latent_size)
+    quantizer.eval()
+    with torch.no_grad():
+        coarse = quantizer.embed(quantizer.quantize(z).tokens[:-1])  # the finest grid is the latent's
+    finest = (z - coarse).permute(0, 2, 3, 1).reshape(-1, z.shape[1])
+    before = quantizer.codebooks.detach().clone()
+    quantizer.train()
+    quantizer.quantize(z)  # the RESTART_EVERY-th update: dead codes move
+    after = quantizer.codebooks.detach()[0]
+    moved = (after != before[0]).any(1)
+    assert moved.sum() >= 16  # nearly every code is dead in a collapsed codebook
+    distance = torch.cdist(after[moved], finest, compute_mode="donot_use_mm_for_euclid_dist").amin(1)
+    if pool == "finest":
+        assert distance.max() < 1e-5, distance
+    else:  # some land on the coarse scales' residuals, far from every finest one
+        assert distance.max() > 1, distance
 
 
 def test_frozen_or_eval_quantizer_never_restarts():
