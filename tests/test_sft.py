@@ -399,6 +399,44 @@ def test_codebook_benchmark_reports_every_variant_and_scale(demos, tmp_path):
     assert record["model"].endswith(MODEL_ZIP) and record["codebook_size"] == 32 and len(record["scales"]) == 4
 
 
+def _benchmark(name: str) -> str:
+    return os.path.join(os.path.dirname(__file__), os.pardir, "benchmarks", name)
+
+
+def test_tokenizer_stability_finds_the_collapse_step_by_hand():
+    sys.path.insert(0, os.path.dirname(_benchmark("tokenizer_stability.py")))
+    try:
+        from tokenizer_stability import find_collapse
+    finally:
+        sys.path.pop(0)
+    # Smoothed: 0.5 for 10 steps, then 0.69, 0.8762, 1.0587 (> 2 x 0.5 at step 13), 1.2375.
+    series = [0.5] * 10 + [10.0] * 5
+    step, smoothed = find_collapse(series, warmup=0, factor=2.0)
+    assert step == 13 and smoothed[-1] == pytest.approx(1.058676)
+    assert find_collapse(series, warmup=13, factor=2.0)[0] == 14
+    assert find_collapse(series, warmup=0, factor=3.0)[0] is None
+
+
+def test_tokenizer_stability_replays_the_sft_tokenizer_phase(demos, tmp_path):
+    trainer = Trainer(DemoData(demos), tmp_path / "run", _config(max_steps=dict(tokenizer=30, main=0),
+                                                                 tokenizer_keep_best=False), progress=False)
+    trainer.run()
+    out = tmp_path / "stability.json"
+    subprocess.run([sys.executable, _benchmark("tokenizer_stability.py"), "--demos", str(demos), "--preset", "tiny",
+                    "--steps", "30", "--trace-every", "10", "--variant", "dead_code_pool='all'", "--variant", "",
+                    "--json", str(out)], check=True, capture_output=True, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    records = json.loads(out.read_text())
+    assert [r["overrides"] for r in records] == [{"dead_code_pool": "all"}, {}]
+    # The same batches and updates as the run's tokenizer phase: its smoothed loss to the last digit.
+    assert records[1]["final_reconstruction"] == trainer.state["loss_ema"]["tokenizer"]["reconstruction"]
+    for record in records:
+        assert record["steps"] == 30 and record["collapse_step"] is None  # warmup 100: no call yet
+        assert [t["step"] for t in record["trace"]] == [10, 20, 30]
+        assert all(t["latent_rms"] > 0 for t in record["trace"])
+        assert [r["step"] for r in record["restarts"]] == [25]  # the first look for dead codes
+        assert record["best_reconstruction"] <= record["final_reconstruction"]
+
+
 def _number_reading():
     import importlib.util
 

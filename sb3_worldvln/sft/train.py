@@ -206,6 +206,12 @@ def build_model(env_config: dict, preset: str, model_overrides: dict | None = No
     return model
 
 
+def smoothed_loss(average: float | None, value: float) -> float:
+    """The running average of a phase's loss after one more step's ``value`` (about the last 50
+    steps): what the reports show and the tokenizer's keep-best compares."""
+    return value if average is None else 0.98 * average + 0.02 * value
+
+
 def tokenizer_weights(path: str, config: WorldVLNConfig) -> dict[str, torch.Tensor]:
     """The tokenizer state dict of the model zip at ``path`` (any zip :func:`load_model` reads).
 
@@ -350,8 +356,8 @@ class Trainer:
             scalars = step_fn()
             dt = time.perf_counter() - t0
             ema = self.state.setdefault("loss_ema", {}).setdefault(phase, {})
-            for key, value in scalars.items():  # smoothed losses for the report (about the last 50 steps)
-                ema[key] = value if key not in ema else 0.98 * ema[key] + 0.02 * value
+            for key, value in scalars.items():
+                ema[key] = smoothed_loss(ema.get(key), value)
             self.state["elapsed"] += dt
             self.state["train_seconds"] += dt
             self.state["step"] += 1
