@@ -38,6 +38,15 @@ def parse_variant(text: str) -> dict:
     return dict(model_override(item) for item in text.split(",") if item)
 
 
+def add_tokenizer_arguments(parser: argparse.ArgumentParser, example: str) -> None:
+    """``--demos``, ``--preset`` and ``--variant`` (``example``: an override for the help text), the
+    arguments of the benchmarks that train tokenizer variants."""
+    parser.add_argument("--demos", required=True, help="demonstration folder (collect_demonstrations)")
+    parser.add_argument("--preset", default="small", choices=["tiny", "small", "base"])
+    parser.add_argument("--variant", action="append", default=None, type=parse_variant,
+                        help=f"model overrides, e.g. {example} (repeatable; default: the preset)")
+
+
 def perplexity(ids: np.ndarray, size: int) -> float:
     """exp(entropy) of the empirical distribution of ``ids`` over ``size`` codes."""
     p = np.bincount(ids.ravel(), minlength=size) / ids.size
@@ -106,10 +115,7 @@ def format_records(records: list[dict]) -> str:
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--demos", required=True, help="demonstration folder (collect_demonstrations)")
-    parser.add_argument("--preset", default="small", choices=["tiny", "small", "base"])
-    parser.add_argument("--variant", action="append", default=None, type=parse_variant,
-                        help="model overrides, e.g. dead_code_threshold=0 (repeatable; default: the preset)")
+    add_tokenizer_arguments(parser, "dead_code_threshold=0")
     parser.add_argument("--model", nargs="+", default=None,
                         help="report the tokenizers of these model zips instead of training variants")
     parser.add_argument("--steps", type=int, default=900, help="tokenizer steps per variant")

@@ -23,7 +23,7 @@ import json
 import tempfile
 import time
 
-from tokenizer_codebook import parse_variant
+from tokenizer_codebook import add_tokenizer_arguments
 
 from sb3_worldvln.io import atomic_write_text
 from sb3_worldvln.sft.data import DemoData
@@ -101,10 +101,7 @@ def format_records(records: list[dict]) -> str:
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--demos", required=True, help="demonstration folder (collect_demonstrations)")
-    parser.add_argument("--preset", default="small", choices=["tiny", "small", "base"])
-    parser.add_argument("--variant", action="append", default=None, type=parse_variant,
-                        help="model overrides, e.g. dead_code_pool='all' (repeatable; default: the preset)")
+    add_tokenizer_arguments(parser, "dead_code_pool='all'")
     parser.add_argument("--steps", type=int, default=1700, help="tokenizer steps per variant at most")
     parser.add_argument("--warmup", type=int, default=100, help="steps before a collapse can be called")
     parser.add_argument("--factor", type=float, default=2.0, help="collapse: smoothed loss above this x its best")
