@@ -40,7 +40,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     from sb3_worldvln.sft.train import LR_SCHEDULES, SFTConfig
 
     parser.add_argument("--suite", default="uavflow", choices=sorted(SUITE_ALIASES))
-    parser.add_argument("--out", required=True, help="run folder: demos/, checkpoint.pt, tokens.npz, tb/, model.zip")
+    parser.add_argument("--out", required=True,
+                        help="run folder: demos/, checkpoint.pt, tokenizer.zip, tokens.npz, tb/, model.zip")
     parser.add_argument("--demos", default=None, help="demonstration folder (default OUT/demos)")
     parser.add_argument("--episodes", type=int, default=2000, help="oracle demonstration episodes (train split)")
     parser.add_argument("--n-envs", type=int, default=32, help="episodes simulated side by side while collecting")
@@ -78,7 +79,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "reconstruction (the behaviour of runs before tokenizer_keep_best)")
     parser.add_argument("--tokenizer-from", default=None, metavar="ZIP",
                         help="freeze this model zip's tokenizer instead of training one (the tokenizer "
-                             "phase is skipped; for A/B runs that should read the same tokens)")
+                             "phase is skipped; for A/B runs that should read the same tokens; another "
+                             "run's OUT/tokenizer.zip exists once its tokenizer phase ends)")
     parser.add_argument("--eval-every", type=float, default=0.0,
                         help="validation SR every N minutes of the main phase (no policy exists before it; 0: never)")
     parser.add_argument("--eval-episodes", type=int, default=40, help="episodes per periodic validation")

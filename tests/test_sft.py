@@ -13,7 +13,7 @@ from sb3_worldvln.envs.config import EnvConfig
 from sb3_worldvln.envs.core import SimulatorCore
 from sb3_worldvln.envs.vec_env import AerialVLNVecEnv
 from sb3_worldvln.sft import DemoData, SFTConfig, Trainer, collect_demonstrations, observation_frames
-from sb3_worldvln.sft.train import CHECKPOINT, MODEL_ZIP, snapshot_path
+from sb3_worldvln.sft.train import CHECKPOINT, MODEL_ZIP, TOKENIZER_ZIP, snapshot_path
 
 ENV = dict(height=32, width=32)
 
@@ -263,19 +263,26 @@ def test_checkpoint_carries_the_tokenizer_phases_best_weights(demos, tmp_path):
         torch.testing.assert_close(value, weights[key])
 
 
-def test_tokenizer_from_freezes_another_runs_tokenizer_and_reads_its_tokens(demos, tmp_path):
-    source = Trainer(DemoData(demos), tmp_path / "source", _config(max_steps=dict(tokenizer=3, main=0)),
+@pytest.mark.parametrize("source_zip", [MODEL_ZIP, TOKENIZER_ZIP])
+def test_tokenizer_from_freezes_another_runs_tokenizer_and_reads_its_tokens(demos, tmp_path, source_zip):
+    source = Trainer(DemoData(demos), tmp_path / "source", _config(max_steps=dict(tokenizer=3, main=2)),
                      progress=False)
     source.run()
     expected = source.tokenizer.state_dict()
+    # tokenizer.zip is the model as the tokenizer phase left it: the main phase trained on after it.
+    early = PPO.load(tmp_path / "source" / TOKENIZER_ZIP, device="cpu").policy.state_dict()
+    final = source.policy.state_dict()
+    assert all(torch.equal(early[f"features_extractor.tokenizer.{k}"], v) for k, v in expected.items())
+    assert not all(torch.equal(early[k], final[k]) for k in early if k.startswith("features_extractor.world_model."))
     borrower = Trainer(DemoData(demos), tmp_path / "borrower",
-                       _config(seed=1, tokenizer_from=tmp_path / "source" / MODEL_ZIP,
+                       _config(seed=1, tokenizer_from=tmp_path / "source" / source_zip,
                                max_steps=dict(tokenizer=3, main=1)), progress=False)
     assert not torch.equal(next(iter(borrower.tokenizer.state_dict().values())), next(iter(expected.values())))
     borrower.run()
     for key, value in borrower.tokenizer.state_dict().items():
         torch.testing.assert_close(value, expected[key], rtol=0, atol=0)
     assert borrower.state["phase_stats"]["tokenizer"] == {"steps": 0, "seconds": 0.0}
+    assert not (tmp_path / "borrower" / TOKENIZER_ZIP).exists()  # nothing of its own to lend
     assert not any(p.requires_grad for p in borrower.tokenizer.parameters())
     with np.load(tmp_path / "source" / "tokens.npz") as a, np.load(tmp_path / "borrower" / "tokens.npz") as b:
         assert sorted(a.files) == sorted(b.files)
@@ -299,6 +306,16 @@ def test_tokenizer_from_refuses_a_tokenizer_built_otherwise(demos, tmp_path):
         with pytest.raises(SystemExit, match="--tokenizer-from"):
             main([*common, "--out", str(tmp_path / "refused"), "--tokenizer-from", str(source)])
         assert not (tmp_path / "refused").exists()
+
+
+def test_main_phase_warns_when_the_token_cache_ate_its_budget(demos, tmp_path):
+    trainer = Trainer(DemoData(demos), tmp_path, _config(max_steps={}), progress=False)
+    budget = trainer.config.phase_seconds("main")
+    trainer.state["phase_stats"]["cache"] = {"steps": 0, "seconds": budget + 5}
+    trainer.state.update(phase="main", step=0, elapsed=0.0)
+    with pytest.warns(RuntimeWarning, match=rf"caching the tokens took {budget + 5:.0f} s of its {budget:.0f} s"):
+        trainer._loop("main", lambda: pytest.fail("no main step fits the budget"), 8)
+    assert trainer.state["step"] == 0
 
 
 def test_checkpoint_resume_continues_the_step_count(demos, tmp_path):

@@ -3,8 +3,10 @@
 Phases, each with a wall-clock budget (a share of ``minutes``) and optionally a step limit:
 
 1. ``tokenizer``: the video tokenizer on demonstration clips (reconstruction + commitment +
-   codebook losses), then frozen at its best smoothed reconstruction (``tokenizer_keep_best``); or
-   another model's tokenizer, loaded and frozen (``tokenizer_from``).
+   codebook losses), then frozen at its best smoothed reconstruction (``tokenizer_keep_best``) and
+   saved as ``tokenizer.zip`` (a model zip whose only trained part is that tokenizer, so a second run
+   can borrow it while this one goes on); or another model's tokenizer, loaded and frozen
+   (``tokenizer_from``).
 2. ``cache``: every demonstration video encoded once (:class:`~sb3_worldvln.sft.data.TokenCache`), so
    the later phases never run the image encoder.
 3. ``teacher`` (on by default, the paper's appendix): a :class:`VideoActionTeacher` on raw frames ->
@@ -34,6 +36,7 @@ import math
 import os
 import resource
 import time
+import warnings
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
@@ -53,6 +56,7 @@ LR_SCHEDULES = ("constant", "cosine")
 CHECKPOINT = "checkpoint.pt"
 TOKENIZER_BEST_EVERY = 25  # steps between looks at the smoothed reconstruction; the first at step 50
 MODEL_ZIP = "model.zip"
+TOKENIZER_ZIP = "tokenizer.zip"
 
 
 @dataclass
@@ -79,6 +83,7 @@ class SFTConfig:
         ``minutes`` is not handed to the main phase (pass ``tokenizer_share=0`` for that), so the main
         phase's budget is the one a run that trains its tokenizer gets. For A/B runs: both arms read the
         same tokens, so a quantiser loss spike in one arm's tokenizer phase cannot decide the comparison.
+        Another run's ``OUT/tokenizer.zip`` is there as soon as its tokenizer phase ends.
         The zip's tokenizer must be built as this run's (:data:`TOKENIZER_FIELDS`).
     :param tokenizer_lr: AdamW learning rate of the tokenizer phase. Every later phase sees the world only
         through its tokens, so short budgets live or die by it: at 5e-4 a 45 s phase left the
@@ -233,7 +238,8 @@ class Trainer:
     """Runs the stage-1 phases on one demonstration folder, writing everything under ``out_dir``.
 
     :param data: the demonstrations (:class:`DemoData`).
-    :param out_dir: checkpoints, token cache, tensorboard logs (``tb/``), ``model.zip``, ``history.json``.
+    :param out_dir: checkpoints, token cache, tensorboard logs (``tb/``), ``tokenizer.zip``, ``model.zip``,
+        ``history.json``.
     """
 
     def __init__(self, data: DemoData, out_dir: str | os.PathLike, config: SFTConfig, progress: bool = True) -> None:
@@ -340,7 +346,14 @@ class Trainer:
 
         budget = self.config.phase_seconds(phase)
         if phase == "main":
-            budget -= self.state["phase_stats"].get("cache", {}).get("seconds", 0.0)
+            cache_seconds = self.state["phase_stats"].get("cache", {}).get("seconds", 0.0)
+            if budget <= cache_seconds and self.state["step"] == 0:
+                # A loaded machine can spend the whole budget encoding the demonstrations; say so
+                # rather than save an untrained policy as if it were the run's result.
+                warnings.warn(f"the main phase gets no time: caching the tokens took {cache_seconds:.0f} s "
+                              f"of its {budget:.0f} s budget, so the saved policy is untrained; pass a "
+                              "larger minutes (or run on a less loaded machine)", RuntimeWarning, stacklevel=2)
+            budget -= cache_seconds
         max_steps = self.config.max_steps.get(phase)
         if budget <= 0 or max_steps == 0:
             return
@@ -412,6 +425,7 @@ class Trainer:
                 "last_step": self.state["step"],
                 "last_reconstruction": self.state["loss_ema"]["tokenizer"]["reconstruction"]}
             self.best_tokenizer = None  # its weights are the tokenizer's now; checkpoints need not carry them
+        self.save_model(os.path.join(self.out_dir, TOKENIZER_ZIP))
 
     def _track_best_tokenizer(self) -> None:
         step = self.state["step"]
