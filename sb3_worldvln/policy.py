@@ -35,6 +35,7 @@ from torch import nn
 from sb3_worldvln.distributions import BinnedCategoricalDistribution, check_deterministic_mode
 from sb3_worldvln.features import ObservationContext, WorldVLNExtractor, config_for_spaces
 from sb3_worldvln.model.action_decoder import ActionDecoder
+from sb3_worldvln.model.config import with_fields_added_later
 from sb3_worldvln.model.world_model import ClipPrediction
 
 
@@ -130,6 +131,7 @@ class WorldVLNPolicy(ActorCriticPolicy):
         if use_sde:
             raise ValueError("WorldVLNPolicy does not support gSDE (use_sde=True)")
         self.value_net_arch = value_hidden_sizes(net_arch)
+        config_overrides = with_fields_added_later(config_overrides)  # a zip saved by an older version
         self.config = config_for_spaces(observation_space, action_space, preset, **config_overrides)
         if latent_sampling and self.config.direct_mapping:
             raise ValueError("latent_sampling=True needs predicted latents; direct_mapping=True predicts none")

@@ -240,6 +240,41 @@ def test_grpo_and_policy_zips_keep_their_sizes_when_the_preset_changes(tmp_path,
         np.testing.assert_allclose(loaded.predict(obs, deterministic=True)[0], expected, atol=1e-6)
 
 
+def test_a_zip_saved_before_a_field_existed_rebuilds_the_model_it_saved(tmp_path, monkeypatch):
+    import json
+    import zipfile
+
+    from sb3_worldvln import GRPO
+    from sb3_worldvln.model import config as model_config
+
+    env = make_vec_env(FakeWorldVLNEnv, n_envs=2, seed=0)
+    model = GRPO(WorldVLNPolicy, env, n_steps=4, group_size=2, batch_size=8, seed=0,
+                 policy_kwargs={"preset": "tiny", **model_config.FIELDS_ADDED_LATER})
+    obs = env.reset()
+    expected = model.predict(obs, deterministic=True)[0]
+    model.save(tmp_path / "new.zip")
+    # The zip an older version wrote: its spelled-out config lacks the fields added since.
+    with zipfile.ZipFile(tmp_path / "new.zip") as new, zipfile.ZipFile(tmp_path / "old.zip", "w") as old:
+        for name in new.namelist():
+            content = new.read(name)
+            if name == "data":
+                data = json.loads(content)
+                for key in model_config.FIELDS_ADDED_LATER:
+                    del data["policy_kwargs"][key]
+                content = json.dumps(data).encode()
+            old.writestr(name, content)
+    # A later release turns the number embedding on for "tiny": the old zip still has none.
+    monkeypatch.setitem(model_config.PRESETS, "tiny", {**model_config.PRESETS["tiny"], "number_embedding": True,
+                                                       "dead_code_pool": "finest"})
+    loaded = GRPO.load(tmp_path / "old.zip", env=env).policy
+    assert loaded.config == model.policy.config
+    assert loaded.extractor.text_encoder.number is None
+    np.testing.assert_allclose(loaded.predict(obs, deterministic=True)[0], expected, atol=1e-6)
+    # A new model (overrides that are not a whole saved config) gets today's values.
+    assert _policy().config.dead_code_pool == "finest"
+    assert _policy(number_embedding=False).config.first_digit_id == model_config.WorldVLNConfig.first_digit_id
+
+
 def test_ppo_trains_and_save_load_predicts_identically(tmp_path):
     env = make_vec_env(FakeWorldVLNEnv, n_envs=2, seed=0)
     model = PPO(WorldVLNPolicy, env, n_steps=8, batch_size=8, n_epochs=1, seed=0,

@@ -301,6 +301,28 @@ PRESETS: dict[str, dict] = {
 }
 
 
+#: Config fields added after zips were first saved, each with the value that every zip saved before the
+#: field existed was built with (the digit ids only matter with ``number_embedding``).
+FIELDS_ADDED_LATER: dict[str, object] = {
+    "dead_code_pool": "all", "number_embedding": False,
+    "first_digit_id": WorldVLNConfig.first_digit_id, "decimal_point_id": WorldVLNConfig.decimal_point_id,
+}
+
+
+def with_fields_added_later(overrides: dict) -> dict:
+    """``overrides`` with the :data:`FIELDS_ADDED_LATER` they lack filled in, if they are a saved zip's
+    spelled-out config (``WorldVLNPolicy.resolved_kwargs``: every other field is there); other
+    overrides are returned unchanged.
+
+    A zip names every field of its day, so one that lacks a field predates it and was built with the
+    value listed here: without this, a default changed later would rebuild another model than it saved.
+    """
+    others = set(WorldVLNConfig.field_names()) - set(FIELDS_ADDED_LATER)
+    if not others <= set(overrides):
+        return overrides
+    return {**FIELDS_ADDED_LATER, **overrides}
+
+
 def make_config(preset: str = "small", **overrides) -> WorldVLNConfig:
     """The ``preset`` configuration with ``overrides`` applied (and validated).
 
