@@ -92,20 +92,27 @@ def rotation_fit(commanded: np.ndarray, executed: np.ndarray) -> dict:
     return {"slope": slope, "mean_abs_error_deg": float(np.mean(np.abs(executed - commanded)))}
 
 
-def evaluate_classes(model_path: str, classes: list[str]) -> dict:
-    """Per class SR / position_ok / yaw_ok on every test episode of ``classes``, and Rotate's fit."""
+def evaluate_test_episodes(model_path: str, classes: list[str]) -> list[dict]:
+    """The eval records (``evaluation.evaluate``'s episodes) of every UAVFlow test episode of ``classes``,
+    Fixed instructions, deterministic actions."""
     model = load_model(model_path)
     ids = [i for i in range(num_episodes("uavflow", "test")) if episode_category("uavflow", "test", i) in classes]
-    result = evaluate(SB3Policy(model), "uavflow", "test", "fixed", episodes=ids, progress=False,
-                      **model_env_config(model))
-    record: dict = {"model": model_path, "classes": {}}
-    for name in classes:
-        episodes = [e for e in result.episodes if e[result.group_key] == name]
-        record["classes"][name] = {
-            "episodes": len(episodes),
-            **{key: 100.0 * float(np.mean([e[key] for e in episodes])) for key in ("success", "position_ok", "yaw_ok")},
-        }
-    rotate = [e for e in result.episodes if e[result.group_key] == "rotate"]
+    return evaluate(SB3Policy(model), "uavflow", "test", "fixed", episodes=ids, progress=False,
+                    **model_env_config(model)).episodes
+
+
+def class_rates(episodes: list[dict], name: str) -> dict:
+    """Episode count and SR / position_ok / yaw_ok (percent) of class ``name`` among ``episodes``."""
+    chosen = [e for e in episodes if e["class_id"] == name]
+    return {"episodes": len(chosen),
+            **{key: 100.0 * float(np.mean([e[key] for e in chosen])) for key in ("success", "position_ok", "yaw_ok")}}
+
+
+def evaluate_classes(model_path: str, classes: list[str]) -> dict:
+    """Per class SR / position_ok / yaw_ok on every test episode of ``classes``, and Rotate's fit."""
+    episodes = evaluate_test_episodes(model_path, classes)
+    record: dict = {"model": model_path, "classes": {name: class_rates(episodes, name) for name in classes}}
+    rotate = [e for e in episodes if e["class_id"] == "rotate"]
     if rotate:
         commanded = np.rad2deg([e["reference_end_pose"][3] for e in rotate])
         executed = np.rad2deg([e["final_pose"][3] for e in rotate])

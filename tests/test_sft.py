@@ -420,12 +420,19 @@ def _benchmark(name: str) -> str:
     return os.path.join(os.path.dirname(__file__), os.pardir, "benchmarks", name)
 
 
-def test_tokenizer_stability_finds_the_collapse_step_by_hand():
-    sys.path.insert(0, os.path.dirname(_benchmark("tokenizer_stability.py")))
+def _benchmark_module(name: str):
+    """The script ``benchmarks/{name}.py`` imported as a module, its folder on sys.path as when it runs."""
+    import importlib
+
+    sys.path.insert(0, os.path.dirname(_benchmark(f"{name}.py")))
     try:
-        from tokenizer_stability import find_collapse
+        return importlib.import_module(name)
     finally:
         sys.path.pop(0)
+
+
+def test_tokenizer_stability_finds_the_collapse_step_by_hand():
+    find_collapse = _benchmark_module("tokenizer_stability").find_collapse
     # Smoothed: 0.5 for 10 steps, then 0.69, 0.8762, 1.0587 (> 2 x 0.5 at step 13), 1.2375.
     series = [0.5] * 10 + [10.0] * 5
     step, smoothed = find_collapse(series, warmup=0, factor=2.0)
@@ -454,18 +461,8 @@ def test_tokenizer_stability_replays_the_sft_tokenizer_phase(demos, tmp_path):
         assert record["best_reconstruction"] <= record["final_reconstruction"]
 
 
-def _number_reading():
-    import importlib.util
-
-    path = os.path.join(os.path.dirname(__file__), os.pardir, "benchmarks", "number_reading.py")
-    spec = importlib.util.spec_from_file_location("number_reading", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
 def test_number_reading_subset_keeps_the_classes_episodes_exactly(demos, tmp_path):
-    bench = _number_reading()
+    bench = _benchmark_module("number_reading")
     source = DemoData(demos)
     classes = sorted(set(source.categories))[:2]
     manifest = bench.subset_demos(str(demos), str(tmp_path / "sub"), classes)
@@ -485,12 +482,13 @@ def test_number_reading_subset_keeps_the_classes_episodes_exactly(demos, tmp_pat
 
 
 def test_number_reading_rotation_fit_by_hand():
-    fit = _number_reading().rotation_fit(np.array([60.0, -90.0]), np.array([75.0, -75.0]))
+    rotation_fit = _benchmark_module("number_reading").rotation_fit
+    fit = rotation_fit(np.array([60.0, -90.0]), np.array([75.0, -75.0]))
     # slope = (60 * 75 + 90 * 75) / (60^2 + 90^2) = 11250 / 11700; errors 15 and 15 degrees.
     assert fit["slope"] == pytest.approx(11250 / 11700)
     assert fit["mean_abs_error_deg"] == pytest.approx(15.0)
     # A policy that turns the same angle whatever it is told has slope far below 1 on spread angles.
-    assert _number_reading().rotation_fit(np.array([30.0, 180.0]), np.array([77.0, 77.0]))["slope"] < 0.6
+    assert rotation_fit(np.array([30.0, 180.0]), np.array([77.0, 77.0]))["slope"] < 0.6
 
 
 def test_number_reading_eval_reports_classes_and_rotate_fit(demos, tmp_path):
@@ -504,6 +502,47 @@ def test_number_reading_eval_reports_classes_and_rotate_fit(demos, tmp_path):
     assert set(record["classes"]["rotate"]) == {"episodes", "success", "position_ok", "yaw_ok"}
     assert np.isfinite(record["rotate_fit"]["slope"]) and record["rotate_fit"]["mean_abs_error_deg"] >= 0
     assert "| rotate SR / pos / yaw |" in (tmp_path / "numbers.md").read_text()
+
+
+def test_visual_grounding_within_group_fit_by_hand():
+    fit = _benchmark_module("visual_grounding").within_group_fit
+    # Group means removed: references (-1, 1) and (-2, 0, 2); executed (-0.5, 0.5) and (-1, 0, 1).
+    following = fit([(np.array([1.0, 3.0]), np.array([5.5, 6.5])),
+                     (np.array([8.0, 10.0, 12.0]), np.array([0.0, 1, 2]))])
+    # slope = (0.5 + 0.5 + 2 + 2) / (1 + 1 + 4 + 4) = 0.5; spreads sqrt(10 / 5) and sqrt(2.5 / 5).
+    assert following["slope"] == pytest.approx(0.5)
+    assert following["reference_spread"] == pytest.approx(np.sqrt(2.0))
+    assert following["executed_spread"] == pytest.approx(np.sqrt(0.5))
+    canned = fit([(np.array([1.0, 3.0]), np.array([7.0, 7.0])), (np.array([8.0, 10.0]), np.array([-2.0, -2.0]))])
+    assert canned["slope"] == 0.0 and canned["executed_spread"] == 0.0
+    # Positions: (n, 2) arrays pool both coordinates.
+    xy = fit([(np.array([[0.0, 0.0], [2.0, 4.0]]), np.array([[1.0, 1.0], [3.0, 5.0]]))])
+    assert xy["slope"] == pytest.approx(1.0)
+    assert np.isnan(fit([(np.array([1.0, 1.0]), np.array([0.0, 2.0]))])["slope"])
+
+
+def test_visual_grounding_yaw_groups_facing_back_stay_whole():
+    reference = np.deg2rad([175.0, -175.0, 180.0])
+    executed = np.deg2rad([-170.0, 170.0, 179.0])
+    ref, exe = _benchmark_module("visual_grounding").yaw_deviations(reference, executed)
+    np.testing.assert_allclose(ref, [-5.0, 5.0, 0.0], atol=1e-9)
+    np.testing.assert_allclose(exe, [10.0, -10.0, -1.0], atol=1e-9)
+
+
+def test_visual_grounding_reports_fits_per_class_over_its_side_groups(demos, tmp_path):
+    Trainer(DemoData(demos), tmp_path, _config(), progress=False).run()
+    out = tmp_path / "grounding.json"
+    subprocess.run([sys.executable, _benchmark("visual_grounding.py"), "--models", str(tmp_path / MODEL_ZIP),
+                    "--classes", "turn", "pass", "--json", str(out), "--markdown", str(tmp_path / "grounding.md")],
+                   check=True, capture_output=True)
+    (record,) = json.loads(out.read_text())
+    turn, passing = record["classes"]["turn"], record["classes"]["pass"]
+    assert (turn["episodes"], turn["groups"], passing["episodes"]) == (15, 1, 40)
+    assert 2 <= passing["groups"] <= 4  # by the side it passes on
+    # Turn starts 30 to 75 degrees off the object, either way, and ends where it started.
+    assert 30 < turn["yaw_deg"]["reference_spread"] < 75 and turn["position_m"]["reference_spread"] < 0.01
+    assert np.isfinite(passing["position_m"]["slope"]) and passing["position_m"]["reference_spread"] > 0
+    assert "| turn |" in (tmp_path / "grounding.md").read_text()
 
 
 def test_saved_zip_loads_in_ppo_and_starts_grpo_and_predicts_the_same(demos, tmp_path):
