@@ -120,12 +120,21 @@ def evaluate_classes(model_path: str, classes: list[str]) -> dict:
     return record
 
 
+def model_label(path: str) -> str:
+    """A table's name for a model zip: its run folder for ``RUN/model.zip`` or ``RUN/tokenizer.zip``,
+    else the file's name without ``.zip``."""
+    folder, name = os.path.split(os.path.normpath(path))
+    if name in ("model.zip", "tokenizer.zip") and os.path.basename(folder):
+        return os.path.basename(folder)
+    return name.removesuffix(".zip")
+
+
 def format_markdown(records: list[dict]) -> str:
     classes = list(records[0]["classes"])
     head = ["Model", *(f"{c} SR / pos / yaw" for c in classes), "Rotate slope", "Rotate |error| deg"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in records:
-        cells = [os.path.basename(os.path.dirname(r["model"])) or r["model"]]
+        cells = [model_label(r["model"])]
         halves = ("success", "position_ok", "yaw_ok")
         cells += [" / ".join(f"{r['classes'][c][k]:.1f}" for k in halves) for c in classes]
         fit = r.get("rotate_fit")

@@ -17,10 +17,9 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 
 import numpy as np
-from number_reading import class_rates, evaluate_test_episodes
+from number_reading import class_rates, evaluate_test_episodes, model_label
 
 from sb3_worldvln.envs.geometry import wrap_angle
 from sb3_worldvln.envs.tasks import make_episode
@@ -78,7 +77,7 @@ def format_markdown(records: list[dict]) -> str:
             "position slope", "position spread ref / exec m"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in records:
-        name = os.path.basename(os.path.dirname(r["model"])) or r["model"]
+        name = model_label(r["model"])
         for cls, c in r["classes"].items():
             yaw, pos = c["yaw_deg"], c["position_m"]
             lines.append(f"| {name} | {cls} | {c['success']:.1f} / {c['position_ok']:.1f} / {c['yaw_ok']:.1f} | "

@@ -545,6 +545,52 @@ def test_visual_grounding_reports_fits_per_class_over_its_side_groups(demos, tmp
     assert "| turn |" in (tmp_path / "grounding.md").read_text()
 
 
+def test_tokenizer_objects_recovery_by_hand():
+    recovery = _benchmark_module("tokenizer_objects").object_recovery
+    real = np.zeros((2, 2, 2, 3), np.uint8)
+    erased = real.copy()
+    real[0, 0, 0] = 255  # episode 0: one object pixel, erased to black
+    real[1, :, 0] = 102  # episode 1: two object pixels at 0.4, erased to black
+    exact, dropped = recovery(real, erased, real / 255.0), recovery(real, erased, erased / 255.0)
+    assert (exact["recovery"], dropped["recovery"]) == (1.0, 0.0)
+    assert (exact["object_in_view"], exact["median_object_pixels"]) == (2, 1.5)
+    halfway = real / 255.0 / 2  # every object pixel halfway to black: a quarter of the squared error
+    assert recovery(real, erased, halfway)["recovery"] == pytest.approx(0.75)
+    assert recovery(real, erased, halfway)["median_episode_recovery"] == pytest.approx(0.75)
+    # Pooled, episode 0 (squared error 3 against 6 x 0.16) dominates; the median weighs both alike.
+    only_first = real / 255.0
+    only_first[1] = 0.0
+    assert recovery(real, erased, only_first)["recovery"] == pytest.approx(1 - 0.96 / 3.96)
+    assert recovery(real, erased, only_first)["median_episode_recovery"] == pytest.approx(0.5)
+
+
+def test_tokenizer_objects_erases_only_the_named_object_and_reports_each_model(demos, tmp_path):
+    from sb3_worldvln.envs.tasks import get_scene, make_episode
+
+    bench = _benchmark_module("tokenizer_objects")
+    episode = make_episode("uavflow", "test", 0)
+    scene = get_scene("uavflow", episode.scene_seed)
+    landmark = scene.landmarks[episode.landmark]
+    erased = bench.erase_landmark(scene, episode.landmark)
+    assert erased.num_primitives == scene.num_primitives - len(landmark.primitives)
+    kept = np.setdiff1d(np.arange(scene.num_primitives), landmark.primitives)
+    np.testing.assert_array_equal(erased.prim_params, scene.prim_params[kept])
+    views = bench.start_views(["turn"], 32, 32)
+    assert len(views["episode_id"]) == 15 and views["real"].shape == views["erased"].shape == (15, 32, 32, 3)
+    assert np.any(views["real"] != views["erased"])  # some named objects are in view
+    Trainer(DemoData(demos), tmp_path, _config(), progress=False).run()
+    out = tmp_path / "objects.json"
+    subprocess.run([sys.executable, _benchmark("tokenizer_objects.py"), "--models", str(tmp_path / TOKENIZER_ZIP),
+                    str(tmp_path / MODEL_ZIP), "--classes", "turn", "--json", str(out), "--strip",
+                    str(tmp_path / "strip.png")], check=True, capture_output=True)
+    records = json.loads(out.read_text())
+    assert [r["tokens_per_frame"] for r in records] == [1 + 4 + 16] * 2  # tiny at 32x32: scales 1, 2, 4
+    assert records[0]["object_in_view"] == int(np.any(views["real"] != views["erased"], axis=(1, 2, 3)).sum())
+    # The main phase never trains the tokenizer: both zips reconstruct alike.
+    assert records[0]["recovery"] == pytest.approx(records[1]["recovery"]) and records[0]["recovery"] < 1
+    assert (tmp_path / "strip.png").read_bytes()[:4] == b"\x89PNG"
+
+
 def test_saved_zip_loads_in_ppo_and_starts_grpo_and_predicts_the_same(demos, tmp_path):
     trainer = Trainer(DemoData(demos), tmp_path, _config(final_eval_episodes=2), progress=False)
     model = trainer.run()
