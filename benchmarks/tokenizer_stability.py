@@ -14,12 +14,14 @@ exceeds ``--factor`` times its best so far (none if never; the replay stops ``--
 later). The trace holds, every ``--trace-every`` steps and at every step from 25 before a collapse,
 the losses and the RMS of the continuous latent; ``restarts`` lists each dead-code restart with the
 number of codes it moved and the largest norm a moved code took, beside the codebook's median norm.
+``--save-dir`` also writes each variant's model zip as its replay left it, for ``tokenizer_objects.py``.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import tempfile
 import time
 
@@ -46,7 +48,10 @@ def find_collapse(reconstruction: list[float], warmup: int, factor: float) -> tu
     return None, smoothed
 
 
-def run_variant(data: DemoData, preset: str, overrides: dict, args: argparse.Namespace) -> dict:
+def run_variant(data: DemoData, preset: str, overrides: dict, args: argparse.Namespace,
+                save_path: str | None = None) -> dict:
+    """Replay one variant's tokenizer phase; ``save_path``: also write the model zip as the replay left
+    it (only its tokenizer trained, like an sft run's ``tokenizer.zip``)."""
     with tempfile.TemporaryDirectory() as out:
         trainer = Trainer(data, out, SFTConfig(preset=preset, model_overrides=overrides, seed=args.seed),
                           progress=False)
@@ -79,6 +84,8 @@ def run_variant(data: DemoData, preset: str, overrides: dict, args: argparse.Nam
             if collapse is not None and len(trace_losses) >= collapse + args.after_collapse:
                 break
         seconds = time.perf_counter() - t0
+        if save_path is not None:
+            trainer.save_model(save_path)
     best = min(range(len(smoothed)), key=smoothed.__getitem__)
     near_collapse = range(collapse - 25, len(trace_losses) + 1) if collapse else range(0)
     trace = [{"step": step, **losses, "latent_rms": latent_rms[step - 1]}
@@ -109,6 +116,8 @@ def main() -> int:
     parser.add_argument("--trace-every", type=int, default=25)
     parser.add_argument("--seed", type=int, default=0, help="the sft run's --seed")
     parser.add_argument("--json", required=True)
+    parser.add_argument("--save-dir", help="write each variant's model zip here as variant_<i>.zip (i from 0), "
+                                           "e.g. for tokenizer_objects.py")
     args = parser.parse_args()
     for name in ("steps", "warmup", "after_collapse", "trace_every"):
         if getattr(args, name) < (0 if name in ("warmup", "after_collapse") else 1):
@@ -118,8 +127,11 @@ def main() -> int:
 
     data = DemoData(args.demos)
     records = []
-    for overrides in args.variant or [{}]:
-        records.append(run_variant(data, args.preset, overrides, args))
+    if args.save_dir:
+        os.makedirs(args.save_dir, exist_ok=True)
+    for index, overrides in enumerate(args.variant or [{}]):
+        save_path = os.path.join(args.save_dir, f"variant_{index}.zip") if args.save_dir else None
+        records.append({**run_variant(data, args.preset, overrides, args, save_path), "zip": save_path})
         atomic_write_text(args.json, json.dumps(records, indent=1) + "\n")
         print(format_records(records[-1:]), flush=True)
     print(format_records(records))

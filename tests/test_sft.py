@@ -448,9 +448,15 @@ def test_tokenizer_stability_replays_the_sft_tokenizer_phase(demos, tmp_path):
     out = tmp_path / "stability.json"
     subprocess.run([sys.executable, _benchmark("tokenizer_stability.py"), "--demos", str(demos), "--preset", "tiny",
                     "--steps", "30", "--trace-every", "10", "--variant", "dead_code_pool='all'", "--variant", "",
-                    "--json", str(out)], check=True, capture_output=True, env={**os.environ, "OMP_NUM_THREADS": "1"})
+                    "--json", str(out), "--save-dir", str(tmp_path / "zips")], check=True, capture_output=True,
+                   env={**os.environ, "OMP_NUM_THREADS": "1"})
     records = json.loads(out.read_text())
     assert [r["overrides"] for r in records] == [{"dead_code_pool": "all"}, {}]
+    # The second variant's zip holds the run's tokenizer weights (same steps, no keep-best).
+    assert records[1]["zip"] == str(tmp_path / "zips" / "variant_1.zip")
+    saved = PPO.load(records[1]["zip"], device="cpu").policy.extractor.tokenizer.state_dict()
+    for key, value in trainer.tokenizer.state_dict().items():
+        torch.testing.assert_close(saved[key], value, rtol=0, atol=0)
     # The same batches and updates as the run's tokenizer phase: its smoothed loss to the last digit.
     assert records[1]["final_reconstruction"] == trainer.state["loss_ema"]["tokenizer"]["reconstruction"]
     for record in records:
