@@ -467,6 +467,17 @@ def test_tokenizer_stability_replays_the_sft_tokenizer_phase(demos, tmp_path):
         assert record["best_reconstruction"] <= record["final_reconstruction"]
 
 
+def test_main_throughput_benchmark_runs_each_variants_main_phase(demos, tmp_path):
+    out = tmp_path / "throughput.json"
+    subprocess.run([sys.executable, _benchmark("sft_main_throughput.py"), "--demos", str(demos), "--preset", "tiny",
+                    "--steps", "2", "--variant", "", "--variant", "spatial_downsample=4", "--json", str(out)],
+                   check=True, capture_output=True, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    records = json.loads(out.read_text())
+    # tiny at 32x32: 8x gives a 4x4 latent (scales 1, 2, 4), 4x an 8x8 one (1, 2, 4, 8).
+    assert [r["tokens_per_frame"] for r in records] == [21, 85]
+    assert all(r["main_steps"] == 2 and r["main_samples_per_s"] > 0 and r["cache_seconds"] > 0 for r in records)
+
+
 def test_number_reading_subset_keeps_the_classes_episodes_exactly(demos, tmp_path):
     bench = _benchmark_module("number_reading")
     source = DemoData(demos)
