@@ -115,7 +115,7 @@ def strip_png(views: dict[str, np.ndarray], reconstructions: list[np.ndarray], c
     rows = [views["real"][:count]] + [(r[:count] * 255).round().astype(np.uint8) for r in reconstructions]
     rows.append(views["erased"][:count])
     image = np.concatenate([np.concatenate(list(row), axis=1) for row in rows], axis=0)
-    image = cv2.resize(image, None, fx=3, fy=3, interpolation=cv2.INTER_NEAREST)
+    image = cv2.resize(image, None, fx=2, fy=2, interpolation=cv2.INTER_NEAREST)
     ok, encoded = cv2.imencode(".png", image[..., ::-1])
     if not ok:
         raise RuntimeError("PNG encoding failed")
