@@ -129,6 +129,15 @@ def model_label(path: str) -> str:
     return name.removesuffix(".zip")
 
 
+def write_report(records: list[dict], table: str, json_path: str | None, markdown_path: str | None) -> None:
+    """Print the markdown ``table``; write ``records`` as JSON and the table as markdown where asked."""
+    print(table)
+    if json_path:
+        atomic_write_text(json_path, json.dumps(records, indent=2) + "\n")
+    if markdown_path:
+        atomic_write_text(markdown_path, table + "\n")
+
+
 def format_markdown(records: list[dict]) -> str:
     classes = list(records[0]["classes"])
     head = ["Model", *(f"{c} SR / pos / yaw" for c in classes), "Rotate slope", "Rotate |error| deg"]
@@ -161,12 +170,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{args.out}: {manifest['episodes']} episodes, {manifest['samples']} segments of {args.classes}")
         return 0
     records = [evaluate_classes(path, args.classes) for path in args.models]
-    text = format_markdown(records)
-    print(text)
-    if args.json:
-        atomic_write_text(args.json, json.dumps(records, indent=2) + "\n")
-    if args.markdown:
-        atomic_write_text(args.markdown, text + "\n")
+    write_report(records, format_markdown(records), args.json, args.markdown)
     return 0
 
 

@@ -31,7 +31,7 @@ def main_throughput(data: DemoData, preset: str, overrides: dict, steps: int) ->
         trainer = Trainer(data, out, config, progress=False)
         trainer.run()
     config = trainer.policy.config
-    return {"preset": preset, "overrides": overrides, "tokens_per_frame": sum(s * s for s in config.scales),
+    return {"preset": preset, "overrides": overrides, "tokens_per_frame": config.tokens_per_latent_frame,
             "cache_seconds": trainer.report["phases"]["cache"]["seconds"],
             "main_steps": trainer.report["phases"]["main"]["steps"],
             "main_seconds": trainer.report["phases"]["main"]["seconds"],

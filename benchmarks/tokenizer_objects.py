@@ -20,19 +20,18 @@ run's ``tokenizer.zip`` is there as soon as its tokenizer phase ends)::
 from __future__ import annotations
 
 import argparse
-import json
 from dataclasses import replace
 
 import numpy as np
 import torch
-from number_reading import model_label
+from number_reading import model_label, write_report
 
 from sb3_worldvln.envs.config import EnvConfig
 from sb3_worldvln.envs.render import Renderer
 from sb3_worldvln.envs.scene import Scene
 from sb3_worldvln.envs.tasks import episode_category, get_scene, make_episode, num_episodes
 from sb3_worldvln.eval_cli import load_model
-from sb3_worldvln.io import atomic_write_bytes, atomic_write_text
+from sb3_worldvln.io import atomic_write_bytes
 
 OBJECT_CLASSES = ("approach", "land", "pass", "turn", "surround", "move")
 
@@ -139,17 +138,11 @@ def main(argv: list[str] | None = None) -> int:
     for path, model in zip(args.models, models):
         reconstructions.append(reconstruct(model.policy.extractor.tokenizer, views["real"]))
         config = model.policy.config
-        cells = sum(s * s for s in config.scales)
         records.append({"model": path, "name": model_label(path),
                         "spatial_downsample": config.spatial_downsample, "scales": list(config.scales),
-                        "tokens_per_frame": cells,
+                        "tokens_per_frame": config.tokens_per_latent_frame,
                         **object_recovery(views["real"], views["erased"], reconstructions[-1])})
-    text = format_markdown(records)
-    print(text)
-    if args.json:
-        atomic_write_text(args.json, json.dumps(records, indent=2) + "\n")
-    if args.markdown:
-        atomic_write_text(args.markdown, text + "\n")
+    write_report(records, format_markdown(records), args.json, args.markdown)
     if args.strip:
         atomic_write_bytes(args.strip, strip_png(views, reconstructions))
     return 0

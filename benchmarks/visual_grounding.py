@@ -16,14 +16,12 @@ spread (standard deviation) of both about their group means::
 from __future__ import annotations
 
 import argparse
-import json
 
 import numpy as np
-from number_reading import class_rates, evaluate_test_episodes, model_label
+from number_reading import class_rates, evaluate_test_episodes, model_label, write_report
 
 from sb3_worldvln.envs.geometry import wrap_angle
 from sb3_worldvln.envs.tasks import make_episode
-from sb3_worldvln.io import atomic_write_text
 
 OBJECT_CLASSES = ("approach", "land", "pass", "turn")
 
@@ -94,12 +92,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--markdown")
     args = parser.parse_args(argv)
     records = [grounding_record(path, args.classes) for path in args.models]
-    text = format_markdown(records)
-    print(text)
-    if args.json:
-        atomic_write_text(args.json, json.dumps(records, indent=2) + "\n")
-    if args.markdown:
-        atomic_write_text(args.markdown, text + "\n")
+    write_report(records, format_markdown(records), args.json, args.markdown)
     return 0
 
 

@@ -264,6 +264,11 @@ class WorldVLNConfig:
         )
 
     @property
+    def tokens_per_latent_frame(self) -> int:
+        """Tokens of one latent frame, all scales (21 for a 4x4 latent at scales 1, 2, 4)."""
+        return sum(rows * cols for rows, cols in self.scale_grids)
+
+    @property
     def decoder_grid(self) -> tuple[int, int]:
         """(rows, cols) of the action decoder's and teacher's spatial token grid."""
         return self.latent_height // self.decoder_patch, self.latent_width // self.decoder_patch
