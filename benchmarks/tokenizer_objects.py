@@ -31,7 +31,7 @@ from sb3_worldvln.envs.render import Renderer
 from sb3_worldvln.envs.scene import Scene
 from sb3_worldvln.envs.tasks import episode_category, get_scene, make_episode, num_episodes
 from sb3_worldvln.eval_cli import load_model
-from sb3_worldvln.io import atomic_write_bytes
+from sb3_worldvln.io import atomic_write_png
 
 OBJECT_CLASSES = ("approach", "land", "pass", "turn", "surround", "move")
 
@@ -107,18 +107,13 @@ def format_markdown(records: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def strip_png(views: dict[str, np.ndarray], reconstructions: list[np.ndarray], count: int = 8) -> bytes:
-    """Rows: real frames, each model's reconstruction of them, the erased frames; first ``count`` episodes."""
-    import cv2
-
+def strip_image(views: dict[str, np.ndarray], reconstructions: list[np.ndarray], count: int = 8) -> np.ndarray:
+    """Rows: real frames, each model's reconstruction of them, the erased frames; first ``count``
+    episodes, each pixel doubled: (rows * 2H, count * 2W, 3) uint8 RGB."""
     rows = [views["real"][:count]] + [(r[:count] * 255).round().astype(np.uint8) for r in reconstructions]
     rows.append(views["erased"][:count])
     image = np.concatenate([np.concatenate(list(row), axis=1) for row in rows], axis=0)
-    image = cv2.resize(image, None, fx=2, fy=2, interpolation=cv2.INTER_NEAREST)
-    ok, encoded = cv2.imencode(".png", image[..., ::-1])
-    if not ok:
-        raise RuntimeError("PNG encoding failed")
-    return encoded.tobytes()
+    return image.repeat(2, axis=0).repeat(2, axis=1)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -144,7 +139,7 @@ def main(argv: list[str] | None = None) -> int:
                         **object_recovery(views["real"], views["erased"], reconstructions[-1])})
     write_report(records, format_markdown(records), args.json, args.markdown)
     if args.strip:
-        atomic_write_bytes(args.strip, strip_png(views, reconstructions))
+        atomic_write_png(args.strip, strip_image(views, reconstructions))
     return 0
 
 

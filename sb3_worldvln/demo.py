@@ -25,7 +25,7 @@ from sb3_worldvln.compare import METHODS, CompareConfig, Comparison, format_repo
 from sb3_worldvln.envs.aerial_vln import AerialVLNEnv
 from sb3_worldvln.envs.tasks import get_scene
 from sb3_worldvln.envs.topdown import AGENT_RGB, OTHER_RGB, REFERENCE_RGB, draw_topdown
-from sb3_worldvln.io import atomic_write_bytes
+from sb3_worldvln.io import atomic_write_png
 
 SUITES = ("uavflow", "indoor")
 DEMO_METHODS = ("sft", "sft_grpo", "ppo_mlp")
@@ -79,9 +79,9 @@ def _write_pictures(out: str, per_suite: int = 3) -> None:
             obs, *_ = env.step(info["expert_action"])
             strips.append(_caption(np.concatenate(list(obs["frames"]), axis=1), info["instruction_text"]))
             maps.append(_paths_picture(env, options))
-    _save_png(os.path.join(out, "frames.png"), np.concatenate(strips, axis=0))
+    atomic_write_png(os.path.join(out, "frames.png"), np.concatenate(strips, axis=0))
     rows = [np.concatenate(maps[i:i + per_suite], axis=1) for i in range(0, len(maps), per_suite)]
-    _save_png(os.path.join(out, "trajectories.png"), np.concatenate(rows, axis=0))
+    atomic_write_png(os.path.join(out, "trajectories.png"), np.concatenate(rows, axis=0))
 
 
 def _paths_picture(env: AerialVLNEnv, options: dict) -> np.ndarray:
@@ -108,9 +108,3 @@ def _caption(img: np.ndarray, text: str) -> np.ndarray:
     cv2.putText(band, text[: img.shape[1] // 7], (4, 15), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
     return np.concatenate([band, img], axis=0)
 
-
-def _save_png(path: str, rgb: np.ndarray) -> None:
-    ok, data = cv2.imencode(".png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
-    if not ok:
-        raise RuntimeError(f"could not encode {path}")
-    atomic_write_bytes(path, data.tobytes())

@@ -31,6 +31,16 @@ def atomic_write_text(path: str | os.PathLike, text: str) -> None:
     atomic_write_bytes(path, text.encode("utf-8"))
 
 
+def atomic_write_png(path: str | os.PathLike, rgb) -> None:
+    """Write an (H, W, 3) uint8 RGB image as PNG, atomically."""
+    import cv2
+
+    ok, data = cv2.imencode(".png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+    if not ok:
+        raise RuntimeError(f"could not encode {os.fspath(path)!r} as PNG")
+    atomic_write_bytes(path, data.tobytes())
+
+
 def _umask() -> int:
     mask = os.umask(0)
     os.umask(mask)
