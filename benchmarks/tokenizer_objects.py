@@ -71,8 +71,7 @@ def reconstruct(tokenizer, frames: np.ndarray, batch: int = 64) -> np.ndarray:
     out = []
     for start in range(0, len(frames), batch):
         x = tokenizer.frames_to_float(torch.as_tensor(frames[start:start + batch, None]))
-        latent = tokenizer.quantize(tokenizer.encode_continuous(x)).latent
-        out.append(tokenizer.decode(latent)[:, 0].permute(0, 2, 3, 1).numpy())
+        out.append(tokenizer.reconstruct(x)[0][:, 0].permute(0, 2, 3, 1).numpy())
     return np.concatenate(out)
 
 

@@ -16,17 +16,12 @@ from stable_baselines3.common.base_class import BaseAlgorithm
 from tqdm.auto import tqdm
 
 from sb3_worldvln.sft.data import DemoData
-from sb3_worldvln.sft.demos import observation_frames
 
 
 def demo_observations(data: DemoData, index: np.ndarray) -> dict[str, np.ndarray]:
     """The env observations (``frames``, ``instruction``, ``state``) of demonstration samples ``index``."""
-    frames = []
-    for i in index:
-        e = data.sample_episode[i]
-        video = data.frames[data.video_start[e]: data.video_start[e] + data.video_len[e]]
-        frames.append(observation_frames(video, int(data.segment[i]), data.context_frames, data.segment_len))
-    return {"frames": np.stack(frames), "instruction": data.instruction[index], "state": data.state[index]}
+    return {"frames": data.observation_frames(index), "instruction": data.instruction[index],
+            "state": data.state[index]}
 
 
 def behaviour_clone(

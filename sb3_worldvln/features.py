@@ -126,13 +126,24 @@ class WorldVLNExtractor(BaseFeaturesExtractor):
         if freeze_tokenizer:
             self.tokenizer.requires_grad_(False)
 
+    def _history_clips(self, n_history: int) -> list[tuple[int, int]]:
+        """(start, end) latent-frame ranges of the clips among ``n_history`` latent frames after the
+        first one, oldest first: ``clip_latent_frames`` each, counted back from the newest."""
+        per_clip = self.config.clip_latent_frames
+        return [(max(0, e - per_clip), e) for e in range(n_history, 0, -per_clip)][::-1]
+
     def split_clips(self, x: torch.Tensor) -> list[torch.Tensor]:
         """Split (B, T_lat, ...) along latent frames into the first frame and clips of
         ``clip_latent_frames``, counted back from the newest (the oldest clip may be partial)."""
-        per_clip = self.config.clip_latent_frames
         history = x[:, 1:]
-        ends = list(range(history.shape[1], 0, -per_clip))[::-1]
-        return [x[:, :1], *(history[:, max(0, e - per_clip) : e] for e in ends)]
+        return [x[:, :1], *(history[:, start:end] for start, end in self._history_clips(history.shape[1]))]
+
+    def clip_end_frames(self, frames: torch.Tensor) -> list[torch.Tensor]:
+        """The newest frame (B, H, W, 3) of each observed clip of ``frames`` (B, 1 + n * r, H, W, 3),
+        as :meth:`split_clips` splits them: the first frame, then each context clip's last frame."""
+        r = self.config.temporal_downsample
+        ends = [end for _, end in self._history_clips((frames.shape[1] - 1) // r)]
+        return [frames[:, 0], *(frames[:, end * r] for end in ends)]
 
     def clip_tokens(self, frames: torch.Tensor) -> list[list[torch.Tensor]]:
         """Tokens per clip, per scale (B, t_c, rows, cols) of a video (B, 1 + n * r, H, W, 3): the
@@ -154,7 +165,7 @@ class WorldVLNExtractor(BaseFeaturesExtractor):
         text, text_mask = self.text_encoder(ids[:, :used])
         state = obs["state"] if self.config.state_dim else None
         latents = self.clip_latents(obs["frames"])
-        cache = self.world_model.context(text, text_mask, state, latents)
+        cache = self.world_model.context(text, text_mask, state, latents, self.clip_end_frames(obs["frames"]))
         return ObservationContext(cache, cache.features, latents[-1][:, -1:])
 
     def forward(self, observations: dict[str, torch.Tensor]) -> torch.Tensor:

@@ -112,7 +112,8 @@ def test_sampled_actions_map_back_to_their_bins():
 
 # ---------------------------------------------------------------------------------------- policy
 @pytest.mark.parametrize(
-    "kw", [dict(), dict(action_head="gaussian"), dict(latent_sampling=True), dict(direct_mapping=True)]
+    "kw", [dict(), dict(action_head="gaussian"), dict(latent_sampling=True), dict(direct_mapping=True),
+           dict(latent_sampling=True, frame_stem_downsample=8), dict(direct_mapping=True, frame_stem_downsample=8)]
 )
 def test_forward_shapes_and_log_probs(kw):
     policy = _policy(**kw)
@@ -278,7 +279,7 @@ def test_a_zip_saved_before_a_field_existed_rebuilds_the_model_it_saved(tmp_path
 def test_ppo_trains_and_save_load_predicts_identically(tmp_path):
     env = make_vec_env(FakeWorldVLNEnv, n_envs=2, seed=0)
     model = PPO(WorldVLNPolicy, env, n_steps=8, batch_size=8, n_epochs=1, seed=0,
-                policy_kwargs={"preset": "tiny", "wm_layers": 1, "number_embedding": True})
+                policy_kwargs={"preset": "tiny", "wm_layers": 1, "number_embedding": True, "frame_stem_downsample": 8})
     before = [p.detach().clone() for p in model.policy.action_decoder.parameters()]
     model.learn(16)
     after = list(model.policy.action_decoder.parameters())
@@ -289,6 +290,7 @@ def test_ppo_trains_and_save_load_predicts_identically(tmp_path):
     loaded = PPO.load(tmp_path / "m.zip", env=env)
     a2, _ = loaded.predict(obs, deterministic=True)
     assert loaded.policy.config.number_embedding and loaded.policy.extractor.text_encoder.number is not None
+    assert loaded.policy.world_model.frame_stem is not None
     assert a1.shape == (2, 8, 4)
     np.testing.assert_allclose(a1, a2, atol=1e-6)
     # The policy alone round-trips too (SB3's policy.save uses _get_constructor_parameters).

@@ -65,6 +65,7 @@ def test_observation_frames_and_labels_replay_the_env(demos):
     for j, i in enumerate(np.flatnonzero(data.sample_episode == e)):
         obs = core.observations()
         np.testing.assert_array_equal(observation_frames(video, j, 8, 8), obs["frames"][0])
+        np.testing.assert_array_equal(data.observation_frames(np.array([i]))[0], obs["frames"][0])
         np.testing.assert_array_equal(data.instruction[i], obs["instruction"][0])
         np.testing.assert_allclose(data.state[i], obs["state"][0])
         np.testing.assert_allclose(data.expert_action[i], infos[0]["expert_action"])

@@ -69,6 +69,11 @@ class WorldVLNConfig:
         predicted clip, and the world model's pooled context features as its world state (requires
         ``decoder_world_state``; stage 1 then trains no L_wm). Same tokenizer, text encoder and action
         head as the world-action model.
+    :param frame_stem_downsample: 0 (off), or the spatial compression (a power of two dividing
+        ``height`` and ``width``) of a trainable convolution whose tokens of each observed clip's newest
+        raw frame join that clip's summary (:class:`~sb3_worldvln.model.world_model.FrameStem`): what
+        the observation shows reaches the world model past the tokenizer's bottleneck, at
+        (height / it) x (width / it) more tokens per observed clip.
     :param temperature: token sampling temperature (> 0).
     :param top_k: sample among the k most likely tokens (0 = all).
 
@@ -122,6 +127,7 @@ class WorldVLNConfig:
     max_clips: int = 8
     full_sequence: bool = False
     direct_mapping: bool = False
+    frame_stem_downsample: int = 0
     temperature: float = 1.0
     top_k: int = 0
 
@@ -210,6 +216,11 @@ class WorldVLNConfig:
                 "direct_mapping=True needs decoder_world_state=True: the held latent carries no instruction, "
                 "so the decoder would never see the text"
             )
+        stem = self.frame_stem_downsample
+        if stem and (not isinstance(stem, int) or isinstance(stem, bool) or stem < 2 or stem & (stem - 1)
+                     or self.height % stem or self.width % stem):
+            raise ValueError(f"frame_stem_downsample={stem!r} must be 0 (off) or a power of two >= 2 that "
+                             f"divides height={self.height} and width={self.width}")
         if not self.temperature > 0:
             raise ValueError(f"temperature={self.temperature} must be > 0")
         _check_int("top_k", self.top_k, 0, self.codebook_size)
@@ -309,7 +320,7 @@ PRESETS: dict[str, dict] = {
 #: Config fields added after zips were first saved, each with the value that every zip saved before the
 #: field existed was built with (the digit ids only matter with ``number_embedding``).
 FIELDS_ADDED_LATER: dict[str, object] = {
-    "dead_code_pool": "all", "number_embedding": False,
+    "dead_code_pool": "all", "number_embedding": False, "frame_stem_downsample": 0,
     "first_digit_id": WorldVLNConfig.first_digit_id, "decimal_point_id": WorldVLNConfig.decimal_point_id,
 }
 

@@ -291,12 +291,19 @@ class VideoTokenizer(nn.Module):
         frames = self.frame_decoder(feats.flatten(0, 1))
         return torch.sigmoid(frames).reshape(b, feats.shape[1], *frames.shape[1:])
 
+    def reconstruct(self, x: torch.Tensor, num_scales: int | None = None) -> tuple[torch.Tensor, QuantizerOutput]:
+        """Encode, quantise (the first ``num_scales`` scales, default all) and decode a video
+        (B, T, 3, H, W) float in [0, 1]: the reconstruction (same shape, in [0, 1]) and the quantiser's
+        output (tokens, latent and its losses)."""
+        q = self.quantize(self.encode_continuous(x), num_scales)
+        return self.decode(q.latent), q
+
     def losses(self, frames: torch.Tensor) -> dict[str, torch.Tensor]:
         """Training losses on a batch of videos (B, T, H, W, 3) uint8: reconstruction (MSE in [0, 1]),
         commitment and codebook; ``loss`` is their sum."""
         x = self.frames_to_float(frames)
-        q = self.quantize(self.encode_continuous(x))
-        recon = F.mse_loss(self.decode(q.latent), x)
+        reconstruction, q = self.reconstruct(x)
+        recon = F.mse_loss(reconstruction, x)
         return {
             "loss": recon + q.commitment_loss + q.codebook_loss,
             "reconstruction": recon,

@@ -11,7 +11,11 @@ Sequence layout (every part is a block of tokens, its attention is set by an exp
   scale-s tokens. It sees the prefix, the summaries of clips < c and pred(c, s') for s' <= s.
 * summary(c): the full quantised latent of clip c at the finest grid; it carries clip c to later
   clips (which never see clip c's pred blocks). It sees the prefix and summaries of clips <= c.
-  Clip 0 is the first frame: a summary only, never predicted.
+  Clip 0 is the first frame: a summary only, never predicted. With ``config.frame_stem_downsample``
+  the summary also holds tokens of clip c's newest raw frame from a trainable convolution
+  (:class:`FrameStem`): a 16x tokenizer keeps too little of a small object for the policy to find it
+  (README, "What caps the visual classes"), and a summary is never a target, so it can carry more
+  than the tokens do without leaking anything the model has to predict.
 
 So logits of clip c depend only on the instruction, state and clips < c (causality), and at
 inference the observed clips enter as summaries once, in one cached pass; the target clip is then
@@ -110,6 +114,29 @@ class TeacherForced:
     context: WorldModelCache
 
 
+class FrameStem(nn.Module):
+    """Tokens of a raw frame for a summary block: stride-2 3x3 convolutions (GELU between) from
+    (B, H, W, 3) in [0, 255] down by ``config.frame_stem_downsample`` to (B, rows * cols, wm_width),
+    ordered (row, col). Trained with the world model (not frozen like the tokenizer)."""
+
+    def __init__(self, config: WorldVLNConfig) -> None:
+        super().__init__()
+        d = config.wm_width
+        n = config.frame_stem_downsample.bit_length() - 1
+        widths = [min(d, 16 << i) for i in range(n - 1)] + [d]
+        layers: list[nn.Module] = []
+        for c_in, c_out in zip([3, *widths], widths):
+            layers += [nn.Conv2d(c_in, c_out, 3, stride=2, padding=1), nn.GELU()]
+        self.net = nn.Sequential(*layers[:-1])
+        self.kind = nn.Parameter(torch.randn(d) * 0.02)  # tells these tokens from the latent's
+
+    def forward(self, frames: torch.Tensor) -> torch.Tensor:
+        if frames.dim() != 4 or frames.shape[-1] != 3:
+            raise ValueError(f"frames must be (B, H, W, 3), got shape {tuple(frames.shape)}")
+        x = self.net(frames.permute(0, 3, 1, 2).float() / 127.5 - 1)
+        return x.flatten(2).transpose(1, 2)
+
+
 class WorldModel(nn.Module):
     """Transformer over [instruction | first-frame pyramid | clip pyramids ...] (see module docstring).
 
@@ -130,6 +157,7 @@ class WorldModel(nn.Module):
         self.scale_embed = nn.Embedding(self.num_scales + 1, d)  # last row: summary blocks
         self.frame_embed = nn.Embedding(max(config.clip_latent_frames, 1), d)
         self.clip_embed = nn.Embedding(config.max_clips, d)
+        self.frame_stem = FrameStem(config) if config.frame_stem_downsample else None
         self.blocks = nn.ModuleList(
             Block(d, config.wm_heads, config.dropout) for _ in range(config.wm_layers)
         )
@@ -167,12 +195,20 @@ class WorldModel(nn.Module):
     def _meta(self, clip: int, kind: int, scale: int, n: int, device) -> _Meta:
         return _Meta(*(torch.full((n,), v, dtype=torch.long, device=device) for v in (clip, kind, scale)))
 
-    def _summary(self, clip: int, latent: torch.Tensor) -> tuple[torch.Tensor, _Meta]:
-        """Tokens of a summary block from a (B, t, C, h, w) latent."""
+    def _summary(self, clip: int, latent: torch.Tensor, frame: torch.Tensor | None) -> tuple[torch.Tensor, _Meta]:
+        """Tokens of a summary block from a (B, t, C, h, w) latent and, with a frame stem, the clip's
+        newest frame (B, H, W, 3) in [0, 255]."""
         b, t, _, h, w = latent.shape
         x = self.latent_in(latent.permute(0, 1, 3, 4, 2).reshape(b, t * h * w, -1))
         x = x + self._positions(clip, self.num_scales, t, h, w, latent.device)
-        return x, self._meta(clip, SUMMARY, self.num_scales, t * h * w, latent.device)
+        if self.frame_stem is not None:
+            if frame is None:
+                raise ValueError(f"this world model reads each observed clip's newest frame "
+                                 f"(frame_stem_downsample={self.config.frame_stem_downsample}); pass frames")
+            rows, cols = (n // self.config.frame_stem_downsample for n in (self.config.height, self.config.width))
+            stem = self.frame_stem(frame) + self.frame_stem.kind + self.clip_embed.weight[clip]
+            x = torch.cat([x, stem + sincos_2d(rows, cols, self.config.wm_width, latent.device)], 1)
+        return x, self._meta(clip, SUMMARY, self.num_scales, x.shape[1], latent.device)
 
     def _pred(self, clip: int, scale: int, scale_input: torch.Tensor | None, b: int, t: int, device):
         """Tokens of pred(clip, scale); ``scale_input`` (B, t, C, rows, cols) or None at scale 0."""
@@ -219,6 +255,7 @@ class WorldModel(nn.Module):
         state: torch.Tensor | None,
         clips: list[list[torch.Tensor]],
         quantizer: MultiScaleQuantizer,
+        frames: list[torch.Tensor] | None = None,
     ) -> TeacherForced:
         """Teacher-forced logits of every clip after the first, in one pass, and the world state at
         the last clip (what the action decoder reads when trained on ground-truth latents).
@@ -227,6 +264,8 @@ class WorldModel(nn.Module):
         :param state: (B, state_dim) or None when ``state_dim == 0``.
         :param clips: ground-truth tokens per clip, per scale (B, t_c, rows_s, cols_s) int64; clip 0 is
             the first frame (t = 1), the others have ``clip_latent_frames`` latent frames.
+        :param frames: per observed clip (every clip but the last) its newest frame (B, H, W, 3) in
+            [0, 255]; needed with ``config.frame_stem_downsample`` only.
         """
         if not 2 <= len(clips) <= self.config.max_clips:
             raise ValueError(f"need 2 to max_clips={self.config.max_clips} clips, got {len(clips)}")
@@ -246,7 +285,7 @@ class WorldModel(nn.Module):
                     shapes.append((c, s, tuple(tokens[s].shape)))
             if c < len(clips) - 1:
                 latent = quantizer.embed(flat)
-                xb, mb = self._summary(c, latent.view(b, t, *latent.shape[1:]))
+                xb, mb = self._summary(c, latent.view(b, t, *latent.shape[1:]), None if frames is None else frames[c])
                 xs.append(xb)
                 metas.append(mb)
         x = torch.cat(xs, 1)
@@ -279,10 +318,11 @@ class WorldModel(nn.Module):
         state: torch.Tensor | None,
         clips: list[list[torch.Tensor]],
         quantizer: MultiScaleQuantizer,
+        frames: list[torch.Tensor] | None = None,
     ) -> list[list[torch.Tensor]]:
         """Teacher-forced logits (see :meth:`teacher_forced`): per clip 1.., per scale
         (B, t_c, rows_s, cols_s, V)."""
-        return self.teacher_forced(text, text_mask, state, clips, quantizer).logits
+        return self.teacher_forced(text, text_mask, state, clips, quantizer, frames).logits
 
     def loss(
         self,
@@ -291,9 +331,10 @@ class WorldModel(nn.Module):
         state: torch.Tensor | None,
         clips: list[list[torch.Tensor]],
         quantizer: MultiScaleQuantizer,
+        frames: list[torch.Tensor] | None = None,
     ) -> torch.Tensor:
         """L_wm: mean cross-entropy (nats per token) of the ground-truth tokens of clips 1.."""
-        return token_loss(self(text, text_mask, state, clips, quantizer), clips)
+        return token_loss(self(text, text_mask, state, clips, quantizer, frames), clips)
 
     # -------------------------------------------------------------------------------------- inference
     def context(
@@ -302,17 +343,19 @@ class WorldModel(nn.Module):
         text_mask: torch.Tensor,
         state: torch.Tensor | None,
         latents: list[torch.Tensor],
+        frames: list[torch.Tensor] | None = None,
     ) -> WorldModelCache:
         """Encode the prefix and the observed clips' summaries in one pass and cache them.
 
         :param latents: per observed clip (B, t_c, C, h, w) quantised latent; clip 0 the first frame.
+        :param frames: per observed clip its newest frame (B, H, W, 3) in [0, 255] (with a frame stem).
         """
         if not 1 <= len(latents) < self.config.max_clips:
             raise ValueError(f"need 1 to max_clips - 1 = {self.config.max_clips - 1} observed clips")
         x, valid, meta = self._prefix(text, text_mask, state)
         xs, metas = [x], [meta]
         for c, latent in enumerate(latents):
-            xb, mb = self._summary(c, latent)
+            xb, mb = self._summary(c, latent, None if frames is None else frames[c])
             xs.append(xb)
             metas.append(mb)
         x = torch.cat(xs, 1)

@@ -73,6 +73,18 @@ class DemoData:
         start = self.video_start[self.sample_episode[index]] + self.segment[index] * k
         return self.frames[start[:, None] + np.arange(k + 1)]
 
+    def observation_frames(self, index: np.ndarray) -> np.ndarray:
+        """(B, 1 + context_frames, H, W, 3) uint8: each sample's ``frames`` observation, as the env's
+        history holds it before the segment (:func:`~sb3_worldvln.sft.demos.observation_frames`)."""
+        c = self.context_frames
+        first = self.video_start[self.sample_episode[index]]
+        # Recent frame t of a window that starts c frames back, padded with the first frame: video row
+        # 1 + (segment * K - c + t), or row 0 before the video starts.
+        back = (self.segment[index] * self.segment_len)[:, None] + np.arange(c)[None]
+        recent = np.where(back < c, 0, back - c + 1)
+        rows = first[:, None] + np.concatenate([np.zeros((len(first), 1), np.int64), recent], 1)
+        return self.frames[rows]
+
 
 class TokenCache:
     """Token ids of every latent frame of every demonstration video, per quantisation scale.

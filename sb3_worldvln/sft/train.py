@@ -531,6 +531,9 @@ class Trainer:
         state = torch.from_numpy(self.data.state[index]) if self.mconfig.state_dim else None
         split = self.policy.extractor.split_clips
         clips = [list(c) for c in zip(*(split(t) for t in tokens))]
+        frames = None  # the observed clips' newest frames, which only a frame stem reads
+        if self.mconfig.frame_stem_downsample:
+            frames = self.policy.extractor.clip_end_frames(torch.from_numpy(self.data.observation_frames(index)))
         quantizer = self.tokenizer.quantizer
         direct = self.mconfig.direct_mapping
         with torch.no_grad():
@@ -542,7 +545,7 @@ class Trainer:
             out = {"wm": torch.zeros(())}
         else:
             # One pass gives L_wm and the world state the decoder reads beside the ground-truth latent.
-            forced = self.world_model.teacher_forced(text, mask, state, clips, quantizer)
+            forced = self.world_model.teacher_forced(text, mask, state, clips, quantizer, frames)
             out = {"wm": token_loss(forced.logits, clips, self._scored_clips(index))}
             if cfg.decoder_latents in ("gt", "both"):
                 out["act_gt"] = self.decoder.action_loss(self.decoder(last, target, forced.world_state), actions)
@@ -550,7 +553,7 @@ class Trainer:
         if cfg.decoder_latents in ("predicted", "both") or direct:
             with torch.set_grad_enabled(cfg.predicted_grad or direct):
                 if direct:
-                    context = self.world_model.context(text, mask, state, split(latents[:, : -self.k_lat]))
+                    context = self.world_model.context(text, mask, state, split(latents[:, : -self.k_lat]), frames)
                     pred = self.world_model.hold_clip(context, last)
                 else:  # what the policy decodes at inference, from the context cache of the same pass
                     pred = self.world_model.predict_clip(forced.context, quantizer, "expected")

@@ -44,6 +44,8 @@ def test_unknown_preset():
         (dict(dropout=1.0), "dropout=1.0 is out of range"),
         (dict(wm_layers=0), "wm_layers=0 is out of range; valid: 1 to 256"),
         (dict(dead_code_pool="coarse"), "dead_code_pool='coarse' is not valid; choose one of"),
+        (dict(frame_stem_downsample=3), "frame_stem_downsample=3 must be 0 \\(off\\) or a power of two"),
+        (dict(frame_stem_downsample=128), "frame_stem_downsample=128 .* divides height=64 and width=64"),
     ],
 )
 def test_validation_names_the_field_and_range(overrides, message):

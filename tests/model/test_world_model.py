@@ -1,5 +1,6 @@
 import pytest
 import torch
+import torch.nn.functional as F
 
 from sb3_worldvln.model.config import make_config
 from sb3_worldvln.model.tokenizer import MultiScaleQuantizer
@@ -24,6 +25,12 @@ def _inputs(config, b=2, n_clips=3, seed=0):
         v = config.codebook_size
         clips.append([torch.randint(0, v, (b, t, r, k), generator=g) for r, k in config.scale_grids])
     return text, mask, state, clips
+
+
+def _frames(config, n, b=2, seed=0):
+    """The newest raw frame (B, H, W, 3) in [0, 255] of each of ``n`` observed clips."""
+    g = torch.Generator().manual_seed(seed)
+    return [torch.randint(0, 256, (b, config.height, config.width, 3), generator=g).float() for _ in range(n)]
 
 
 def _latent(quantizer, tokens):
@@ -91,13 +98,14 @@ def test_full_sequence_ignores_real_observations_after_the_first_frame():
     assert not torch.allclose(wm(text, mask, state, changed, quantizer)[1][0], base[1][0])
 
 
-@pytest.mark.parametrize("full_sequence", [False, True])
-def test_kv_cache_decoding_equals_full_recompute(full_sequence):
-    config, wm, quantizer = _setup(full_sequence=full_sequence, temperature=0.7, top_k=10)
+@pytest.mark.parametrize("kw", [dict(full_sequence=False), dict(full_sequence=True), dict(frame_stem_downsample=8)])
+def test_kv_cache_decoding_equals_full_recompute(kw):
+    config, wm, quantizer = _setup(**kw, temperature=0.7, top_k=10)
     text, mask, state, clips = _inputs(config)
-    cache = wm.context(text, mask, state, [_latent(quantizer, c) for c in clips[:2]])
+    frames = _frames(config, 2)  # ignored without a frame stem
+    cache = wm.context(text, mask, state, [_latent(quantizer, c) for c in clips[:2]], frames)
     pred = wm.predict_clip(cache, quantizer, mode="sample", generator=torch.Generator().manual_seed(1))
-    full = wm(text, mask, state, [clips[0], clips[1], pred.tokens], quantizer)[1]
+    full = wm(text, mask, state, [clips[0], clips[1], pred.tokens], quantizer, frames)[1]
     for s in range(len(config.scales)):
         torch.testing.assert_close(pred.logits[s], full[s], rtol=0, atol=1e-5)
     # The sampled tokens' log-probability, recomputed teacher-forced, is the one reported.
@@ -106,16 +114,60 @@ def test_kv_cache_decoding_equals_full_recompute(full_sequence):
     torch.testing.assert_close(pred.log_prob, logp, rtol=0, atol=1e-4)
     torch.testing.assert_close(pred.latent, _latent(quantizer, pred.tokens), rtol=0, atol=1e-6)
     # Forcing the same tokens gives the same log-probability (re-evaluation of a sampled latent).
-    cache = wm.context(text, mask, state, [_latent(quantizer, c) for c in clips[:2]])
+    cache = wm.context(text, mask, state, [_latent(quantizer, c) for c in clips[:2]], frames)
     forced = wm.predict_clip(cache, quantizer, tokens=pred.tokens)
     torch.testing.assert_close(forced.log_prob, pred.log_prob, rtol=0, atol=1e-5)
     # The teacher-forced world state is the one the cached decoder computes from the same tokens.
-    teacher = wm.teacher_forced(text, mask, state, [clips[0], clips[1], pred.tokens], quantizer)
+    teacher = wm.teacher_forced(text, mask, state, [clips[0], clips[1], pred.tokens], quantizer, frames)
     torch.testing.assert_close(teacher.world_state, forced.world_state, rtol=0, atol=1e-5)
     # Its context cache is the one context() builds: decoding from it gives the same clip.
     again = wm.predict_clip(teacher.context, quantizer, tokens=pred.tokens)
     torch.testing.assert_close(again.log_prob, pred.log_prob, rtol=0, atol=1e-4)
     torch.testing.assert_close(again.world_state, forced.world_state, rtol=0, atol=1e-5)
+
+
+def test_frame_stem_frames_condition_only_the_clips_after_theirs():
+    config, wm, quantizer = _setup(frame_stem_downsample=8)
+    text, mask, state, clips = _inputs(config, n_clips=4)
+    frames = _frames(config, 3)
+    base = wm(text, mask, state, clips, quantizer, frames)
+    changed = [f.clone() for f in frames]
+    changed[2] = 255 - changed[2]  # the newest frame of clip 2
+    out = wm(text, mask, state, clips, quantizer, changed)
+    for c in (0, 1):  # clips 1 and 2: predicted before clip 2 is observed
+        for s in range(len(config.scales)):
+            torch.testing.assert_close(out[c][s], base[c][s], rtol=0, atol=0)
+    assert not torch.allclose(out[2][0], base[2][0])  # clip 3 sees clip 2's frame
+    changed[0] = 255 - changed[0]
+    assert not torch.allclose(wm(text, mask, state, clips, quantizer, changed)[0][0], base[0][0])
+    with pytest.raises(ValueError, match="frame_stem_downsample=8.*pass frames"):
+        wm(text, mask, state, clips, quantizer)
+
+
+@pytest.mark.parametrize("stem", [8, 0])
+def test_frame_stem_learns_what_only_the_frame_shows(stem):
+    """Every sample has the same instruction, state and first-clip tokens; only its raw frame (bright
+    or dark) tells which token its next clip starts with. With the frame stem the scale-0 loss falls
+    far below ln 2; without it, it cannot."""
+    config, wm, quantizer = _setup(frame_stem_downsample=stem)
+    wm.train()
+    text, mask, state, clips = _inputs(config, b=8, n_clips=2)
+    text, mask, state = text[:1].expand(8, -1, -1), mask[:1].expand(8, -1), state[:1].expand(8, -1)
+    clips[0] = [ids[:1].expand_as(ids) for ids in clips[0]]
+    bright = (torch.arange(8) % 2 == 1)[:, None, None, None]
+    frame = torch.where(bright, 200.0, 50.0).expand(8, config.height, config.width, 3)
+    clips[1] = [torch.where(bright, 1, 0).expand_as(ids).contiguous() for ids in clips[1]]
+    opt = torch.optim.Adam(wm.parameters(), lr=3e-3)
+    for _ in range(150):
+        scale0 = wm(text, mask, state, clips, quantizer, [frame])[0][0]
+        loss = F.cross_entropy(scale0.reshape(-1, config.codebook_size), clips[1][0].reshape(-1))
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    if stem:
+        assert loss.item() < 0.1, loss.item()
+    else:
+        assert loss.item() > 0.6, loss.item()  # ln 2 = 0.69: a coin toss
 
 
 def test_expected_mode_is_deterministic_and_differentiable():
