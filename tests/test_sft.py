@@ -177,26 +177,34 @@ def test_token_cache_equals_the_extractors_clip_tokens(demos, tmp_path):
                 torch.testing.assert_close(a, b, rtol=0, atol=0)
 
 
-@pytest.mark.parametrize("decoder_latents", ["gt", "predicted"])
-def test_main_steps_reduce_the_loss_on_a_fixed_batch(demos, tmp_path, decoder_latents):
+@pytest.mark.parametrize("decoder_latents, overrides", [("gt", {}), ("predicted", {}),
+                                                        ("predicted", {"frame_stem_downsample": 8})])
+def test_main_steps_reduce_the_loss_on_a_fixed_batch(demos, tmp_path, decoder_latents, overrides):
     torch.manual_seed(0)
     trainer = Trainer(DemoData(demos), tmp_path, _config(decoder_latents=decoder_latents, lr=3e-3,
-                                                        max_steps=dict(tokenizer=2, main=0)), progress=False)
+                                                        max_steps=dict(tokenizer=2, main=0),
+                                                        model_overrides=overrides), progress=False)
     trainer.run()
     index = np.arange(8)
     with torch.no_grad():
         before = {k: float(v) for k, v in trainer.main_losses(index).items()}
+    stem = trainer.world_model.frame_stem
+    stem_before = None if stem is None else [p.detach().clone() for p in stem.parameters()]
     for _ in range(20):
         trainer.main_step(index)
     with torch.no_grad():
         after = {k: float(v) for k, v in trainer.main_losses(index).items()}
     assert after["wm"] < 0.8 * before["wm"]
     assert after["act"] < 0.8 * before["act"]
+    if stem is not None:  # the frame stem trains with the world model
+        assert all(not torch.equal(a, b) for a, b in zip(stem_before, stem.parameters()))
 
 
-def test_direct_mapping_trains_the_action_loss_only(demos, tmp_path):
+@pytest.mark.parametrize("frame_stem_downsample", [0, 8])
+def test_direct_mapping_trains_the_action_loss_only(demos, tmp_path, frame_stem_downsample):
     torch.manual_seed(0)
-    config = _config(lr=3e-3, max_steps=dict(tokenizer=2, main=0), model_overrides={"direct_mapping": True})
+    config = _config(lr=3e-3, max_steps=dict(tokenizer=2, main=0),
+                     model_overrides={"direct_mapping": True, "frame_stem_downsample": frame_stem_downsample})
     trainer = Trainer(DemoData(demos), tmp_path, config, progress=False)
     trainer.run()
     index = np.arange(8)
