@@ -17,10 +17,13 @@ from gymnasium import spaces
 from sb3_worldvln.bench.common import best_rate, print_table, write_json
 from sb3_worldvln.model.config import PRESETS
 from sb3_worldvln.policy import WorldVLNPolicy
+from sb3_worldvln.sft_cli import model_override
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--presets", nargs="+", default=["tiny", "small"], choices=list(PRESETS))
+    parser.add_argument("--model", action="append", default=[], metavar="NAME=VALUE", type=model_override,
+                        help="model config override for every preset, e.g. frame_stem_downsample=16 (repeatable)")
     parser.add_argument("--batches", type=int, nargs="+", default=[1, 64], help="observations per call")
     parser.add_argument("--resolution", type=int, nargs=2, default=[64, 64], metavar=("H", "W"))
     parser.add_argument("--segment-len", type=int, default=8, help="K, waypoints per segment")
@@ -70,12 +73,13 @@ def run(args: argparse.Namespace) -> int:
     for preset in args.presets:
         torch.manual_seed(0)
         policy = WorldVLNPolicy(obs_space, action_space, lambda _: 1e-4, preset=preset,
-                                latent_sampling=args.latent_sampling).to(args.device)
+                                latent_sampling=args.latent_sampling, **dict(args.model)).to(args.device)
         policy.set_training_mode(False)
         params = sum(p.numel() for p in policy.parameters())
         for batch in args.batches:
             record = {"preset": preset, "params": params, "threads": torch.get_num_threads(),
-                      "device": args.device, "latent_sampling": bool(args.latent_sampling)}
+                      "device": args.device, "latent_sampling": bool(args.latent_sampling),
+                      "model_overrides": dict(args.model)}
             record.update(measure(policy, batch, not args.stochastic, args.min_time, args.device))
             records.append(record)
             print_table([record], ["preset", "batch", "ms_per_segment", "ms_per_call", "segments_per_s"])

@@ -1,0 +1,36 @@
+import json
+
+import pytest
+import torch
+
+from sb3_worldvln.cli import main
+
+
+@pytest.fixture
+def one_thread():
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def test_policy_bench_records_each_preset_and_batch_with_its_overrides(tmp_path, one_thread):
+    out = tmp_path / "policy.json"
+    args = ["bench", "policy", "--presets", "tiny", "--batches", "1", "2", "--resolution", "32", "32",
+            "--min-time", "0.05", "--json", str(out)]
+    assert main([*args, "--model", "frame_stem_downsample=16"]) == 0
+    records = json.loads(out.read_text())
+    assert [(r["preset"], r["batch"]) for r in records] == [("tiny", 1), ("tiny", 2)]
+    for r in records:
+        assert r["model_overrides"] == {"frame_stem_downsample": 16}
+        assert r["ms_per_segment"] > 0 and r["segments_per_s"] == pytest.approx(1000 / r["ms_per_segment"])
+    plain = tmp_path / "plain.json"
+    assert main([*args[:-1], str(plain), "--batches", "1"]) == 0
+    record = json.loads(plain.read_text())[0]
+    assert record["model_overrides"] == {} and record["params"] < records[0]["params"]  # the stem's weights
+
+
+def test_policy_bench_rejects_a_bad_override_by_name(capsys):
+    with pytest.raises(SystemExit):
+        main(["bench", "policy", "--model", "frame_stem=16"])
+    assert "'frame_stem' is not a WorldVLNConfig field" in capsys.readouterr().err
