@@ -11,8 +11,11 @@ from stable_baselines3 import PPO
 from sb3_worldvln import GRPO
 from sb3_worldvln.envs.config import EnvConfig
 from sb3_worldvln.envs.core import SimulatorCore
+from sb3_worldvln.envs.geometry import to_local
+from sb3_worldvln.envs.tasks import make_episode
 from sb3_worldvln.envs.vec_env import AerialVLNVecEnv
 from sb3_worldvln.sft import DemoData, SFTConfig, Trainer, collect_demonstrations, observation_frames
+from sb3_worldvln.sft.data import GOAL_SCALE_M, demo_goals, goal_in_body_frame
 from sb3_worldvln.sft.train import CHECKPOINT, MODEL_ZIP, TOKENIZER_ZIP, snapshot_path
 
 ENV = dict(height=32, width=32)
@@ -198,6 +201,53 @@ def test_main_steps_reduce_the_loss_on_a_fixed_batch(demos, tmp_path, decoder_la
     assert after["act"] < 0.8 * before["act"]
     if stem is not None:  # the frame stem trains with the world model
         assert all(not torch.equal(a, b) for a, b in zip(stem_before, stem.parameters()))
+
+
+def test_goal_in_body_frame_by_hand():
+    # A drone at (0, 10, 3) facing +y (yaw 90 degrees); the goal 10 m along +x (its right), 2 m up,
+    # facing -x (a quarter turn more to the left).
+    got = goal_in_body_frame(np.array([[10.0, 10.0, 5.0, np.pi]]), np.array([[0.0, 10.0, 3.0, np.pi / 2]]))
+    np.testing.assert_allclose(got, [[0.0, -1.0, 0.2, 1.0, 0.0]], atol=1e-6)
+
+
+def test_demo_goals_point_at_each_episodes_last_reference_pose(demos):
+    data = DemoData(demos)
+    goals = demo_goals(data)
+    assert goals.shape == (len(data), 5) and goals.dtype == np.float32
+    # The last sample of an expert episode starts where the oracle has (almost) arrived.
+    last = [np.flatnonzero(data.sample_episode == e)[-1] for e in range(len(data.episode_ids))]
+    first = [np.flatnonzero(data.sample_episode == e)[0] for e in range(len(data.episode_ids))]
+    distance = np.linalg.norm(goals[:, :3], axis=1) * GOAL_SCALE_M
+    assert distance[last].mean() < 0.5 * distance[first].mean()
+    spec = data.manifest["spec"]
+    episode = make_episode(spec["suite"], spec["split"], int(data.episode_ids[0]))
+    expected = goal_in_body_frame(to_local(episode.goal, episode.start)[None], np.zeros((1, 4)))
+    np.testing.assert_allclose(goals[first[0]], expected[0], atol=1e-5)  # the start pose is the origin
+
+
+def test_goal_loss_trains_its_head_and_stays_out_of_the_policy(demos, tmp_path):
+    torch.manual_seed(0)
+    trainer = Trainer(DemoData(demos), tmp_path, _config(lr=3e-3, goal_weight=1.0, max_steps=dict(tokenizer=2, main=0)),
+                      progress=False)
+    trainer.run()
+    index = np.arange(8)
+    with torch.no_grad():
+        before = {k: float(v) for k, v in trainer.main_losses(index).items()}
+    for _ in range(20):
+        trainer.main_step(index)
+    with torch.no_grad():
+        after = {k: float(v) for k, v in trainer.main_losses(index).items()}
+    assert after["goal"] < 0.5 * before["goal"]
+    assert before["loss"] == pytest.approx(before["wm"] + before["act"] + before["goal"], rel=1e-5)
+    assert not any("goal" in name for name in trainer.policy.state_dict())
+    trainer.save_checkpoint()
+    again = Trainer(DemoData(demos), tmp_path, _config(lr=3e-3, goal_weight=1.0), progress=False)
+    assert again.load_checkpoint()
+    for a, b in zip(again.goal_head.parameters(), trainer.goal_head.parameters()):
+        torch.testing.assert_close(a, b)
+    plain = Trainer(DemoData(demos), tmp_path / "plain", _config(max_steps=dict(tokenizer=2, main=0)), progress=False)
+    plain.run()
+    assert plain.goal_head is None and "goal" not in plain.main_losses(index)
 
 
 @pytest.mark.parametrize("frame_stem_downsample", [0, 8])
@@ -711,12 +761,13 @@ def test_sft_cli_options_reach_the_run_and_bad_model_overrides_fail_before_demos
     out = tmp_path / "run"
     overrides = ["--model", "dead_code_threshold=0", "--model", "codebook='per_scale'"]
     assert main([*common, "--out", str(out), *overrides, "--lr-schedule", "cosine", "--instructions", "mixed",
-                 "--wm-weight", "0.25", "--act-weight", "2", "--noise-prob", "0.5", "--noise-scale", "0.3",
+                 "--wm-weight", "0.25", "--act-weight", "2", "--goal-weight", "0.5", "--noise-prob", "0.5",
+                 "--noise-scale", "0.3",
                  "--tokenizer-last"]) == 0
     config = json.loads((out / "history.json").read_text())["config"]
     assert config["model_overrides"] == {"dead_code_threshold": 0, "codebook": "per_scale"}
     assert config["lr_schedule"] == "cosine"
-    assert (config["wm_weight"], config["act_weight"]) == (0.25, 2.0)
+    assert (config["wm_weight"], config["act_weight"], config["goal_weight"]) == (0.25, 2.0, 0.5)
     assert config["tokenizer_keep_best"] is False
     spec = json.loads((out / "demos" / "manifest.json").read_text())["spec"]
     assert (spec["instructions"], spec["noise_prob"], spec["noise_scale"]) == ("mixed", 0.5, 0.3)

@@ -14,8 +14,13 @@ import os
 import numpy as np
 import torch
 
+from sb3_worldvln.envs.geometry import to_local
+from sb3_worldvln.envs.tasks import make_episode
 from sb3_worldvln.model.tokenizer import VideoTokenizer
 from sb3_worldvln.sft.demos import MANIFEST
+
+GOAL_SCALE_M = 10.0  # goal offsets are divided by this, so typical ones lie in [-1, 1]
+GOAL_VALUES = 5  # forward, left, up, sin and cos of the yaw to turn
 
 
 class DemoData:
@@ -84,6 +89,34 @@ class DemoData:
         recent = np.where(back < c, 0, back - c + 1)
         rows = first[:, None] + np.concatenate([np.zeros((len(first), 1), np.int64), recent], 1)
         return self.frames[rows]
+
+
+def goal_in_body_frame(goal: np.ndarray, pose: np.ndarray) -> np.ndarray:
+    """Where each goal lies as seen from its pose: (N, 5) float32 of the forward, left and up offsets
+    (divided by :data:`GOAL_SCALE_M`) and the sine and cosine of the yaw still to turn.
+
+    :param goal, pose: (N, 4) poses (x, y, z in metres, yaw in radians) in one frame.
+    """
+    offset = goal[:, :3] - pose[:, :3]
+    cos, sin = np.cos(pose[:, 3]), np.sin(pose[:, 3])
+    forward = cos * offset[:, 0] + sin * offset[:, 1]
+    left = cos * offset[:, 1] - sin * offset[:, 0]
+    turn = goal[:, 3] - pose[:, 3]
+    return np.stack([forward / GOAL_SCALE_M, left / GOAL_SCALE_M, offset[:, 2] / GOAL_SCALE_M,
+                     np.sin(turn), np.cos(turn)], 1).astype(np.float32)
+
+
+def demo_goals(data: DemoData) -> np.ndarray:
+    """(N, 5) :func:`goal_in_body_frame` of every demonstration sample: its episode's goal (rebuilt
+    from the episode id, so the demonstrations store nothing new) seen from the pose before the
+    sample's segment. Privileged simulator knowledge for stage 1's auxiliary goal loss; no policy
+    input holds it."""
+    spec = data.manifest["spec"]
+    episodes = [make_episode(spec["suite"], spec["split"], int(i)) for i in data.episode_ids]
+    goals = np.stack([to_local(e.goal, e.start) for e in episodes])  # in the start frame, as the state is
+    yaw = np.arctan2(data.state[:, 3], data.state[:, 4])
+    pose = np.concatenate([data.state[:, :3], yaw[:, None]], 1).astype(np.float64)
+    return goal_in_body_frame(goals[data.sample_episode], pose)
 
 
 class TokenCache:

@@ -41,6 +41,7 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from sb3_worldvln.io import atomic_write_bytes, atomic_write_text
@@ -48,7 +49,7 @@ from sb3_worldvln.model.action_decoder import VideoActionTeacher, alignment_loss
 from sb3_worldvln.model.config import WorldVLNConfig
 from sb3_worldvln.model.tokenizer import tokenizer_differences
 from sb3_worldvln.model.world_model import token_loss
-from sb3_worldvln.sft.data import DemoData, TokenCache
+from sb3_worldvln.sft.data import GOAL_VALUES, DemoData, TokenCache, demo_goals
 
 PHASES = ("tokenizer", "cache", "teacher", "align", "main")
 DECODER_LATENTS = ("gt", "predicted", "both")
@@ -97,6 +98,12 @@ class SFTConfig:
         classes are learned; it is meant for budgets past convergence.
     :param lr_final_ratio: the cosine schedule's last rate as a share of ``lr``, in [0, 1].
     :param wm_weight, act_weight: weights of L_wm and L_act in the main phase.
+    :param goal_weight: weight of an auxiliary main-phase loss (0: off): a stage-1-only head on the
+        world state the action decoder reads predicts where the episode's goal lies from the current
+        pose (:func:`~sb3_worldvln.sft.data.demo_goals`; smooth L1). The goal of an object-relative
+        instruction depends on where the object stands, so this asks the model for the object's place
+        directly, where the actions only hint at it a degree per waypoint. The head is not saved in
+        the policy.
     :param decoder_latents: ``"gt"``, ``"predicted"`` or ``"both"`` (see module docstring).
     :param predicted_grad: L_act on predicted latents back-propagates into the world model.
     :param eval_every_minutes: validation SR every this many minutes of main-phase training (0: never).
@@ -130,6 +137,7 @@ class SFTConfig:
     grad_clip: float = 1.0
     wm_weight: float = 1.0
     act_weight: float = 1.0
+    goal_weight: float = 0.0
     decoder_latents: str = "predicted"
     predicted_grad: bool = True
     eval_every_minutes: float = 0.0
@@ -164,7 +172,7 @@ class SFTConfig:
         for name in ("lr", "tokenizer_lr", "grad_clip", "checkpoint_minutes"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name}={getattr(self, name)} must be > 0")
-        for name in ("weight_decay", "wm_weight", "act_weight", "eval_every_minutes"):
+        for name in ("weight_decay", "wm_weight", "act_weight", "goal_weight", "eval_every_minutes"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"{name}={getattr(self, name)} must be >= 0")
         marks = self.snapshot_minutes = tuple(float(m) for m in self.snapshot_minutes)
@@ -256,6 +264,11 @@ class Trainer:
         self.decoder = self.policy.action_decoder
         self.mconfig = self.policy.config
         self.teacher = VideoActionTeacher(self.mconfig)
+        self.goal_head, self.goals = None, None
+        if config.goal_weight:
+            width = self.mconfig.wm_width
+            self.goal_head = nn.Sequential(nn.Linear(width, 2 * width), nn.GELU(), nn.Linear(2 * width, GOAL_VALUES))
+            self.goals = torch.from_numpy(demo_goals(data))
         self.rng = np.random.default_rng(config.seed)
         self.state = {"phase": PHASES[0], "step": 0, "elapsed": 0.0, "total_steps": 0, "samples": 0,
                       "train_seconds": 0.0, "history": [], "phase_stats": {}}
@@ -275,8 +288,8 @@ class Trainer:
                 "teacher": lambda: self.teacher.parameters(),
                 "align": lambda: [p for n in ("embed_conv", "upsample", "project")
                                   for p in getattr(self.decoder, n).parameters()],
-                "main": lambda: [p for m in (self.text_encoder, self.world_model, self.decoder)
-                                 for p in m.parameters()],
+                "main": lambda: [p for m in (self.text_encoder, self.world_model, self.decoder, self.goal_head)
+                                 if m is not None for p in m.parameters()],
             }[phase]()
             lr = self.config.tokenizer_lr if phase == "tokenizer" else self.config.lr
             self.optimizers[phase] = torch.optim.AdamW(params, lr=lr, weight_decay=self.config.weight_decay)
@@ -288,6 +301,7 @@ class Trainer:
             "config": asdict(self.config),
             "policy": self.policy.state_dict(),
             "teacher": self.teacher.state_dict(),
+            "goal_head": None if self.goal_head is None else self.goal_head.state_dict(),
             "optimizers": {k: o.state_dict() for k, o in self.optimizers.items()},
             "best_tokenizer": self.best_tokenizer,
             "rng": self.rng.bit_generator.state,
@@ -307,6 +321,8 @@ class Trainer:
         self.state = payload["state"]
         self.policy.load_state_dict(payload["policy"])
         self.teacher.load_state_dict(payload["teacher"])
+        if self.goal_head is not None:
+            self.goal_head.load_state_dict(payload["goal_head"])
         self.best_tokenizer = payload.get("best_tokenizer")  # absent from checkpoints of older versions
         for name, opt_state in payload["optimizers"].items():
             self._optimizer(name).load_state_dict(opt_state)
@@ -561,6 +577,10 @@ class Trainer:
             act_terms.append(out["act_pred"])
         out["act"] = sum(act_terms) / len(act_terms)
         out["loss"] = cfg.wm_weight * out["wm"] + cfg.act_weight * out["act"]
+        if self.goal_head is not None:  # from the world state the decoder reads at inference
+            world_state = pred.world_state if "act_pred" in out else forced.world_state
+            out["goal"] = F.smooth_l1_loss(self.goal_head(world_state), self.goals[torch.as_tensor(index)])
+            out["loss"] = out["loss"] + cfg.goal_weight * out["goal"]
         return out
 
     # ---------------------------------------------------------------------------------- output
