@@ -14,6 +14,7 @@ from sb3_worldvln.envs.core import SimulatorCore
 from sb3_worldvln.envs.geometry import to_local
 from sb3_worldvln.envs.tasks import make_episode
 from sb3_worldvln.envs.vec_env import AerialVLNVecEnv
+from sb3_worldvln.eval_cli import load_model
 from sb3_worldvln.sft import DemoData, SFTConfig, Trainer, collect_demonstrations, observation_frames
 from sb3_worldvln.sft.data import GOAL_SCALE_M, demo_goals, goal_in_body_frame
 from sb3_worldvln.sft.train import CHECKPOINT, MODEL_ZIP, TOKENIZER_ZIP, snapshot_path
@@ -619,6 +620,26 @@ def test_visual_grounding_reports_fits_per_class_over_its_side_groups(demos, tmp
     assert 30 < turn["yaw_deg"]["reference_spread"] < 75 and turn["position_m"]["reference_spread"] < 0.01
     assert np.isfinite(passing["position_m"]["slope"]) and passing["position_m"]["reference_spread"] > 0
     assert "| turn |" in (tmp_path / "grounding.md").read_text()
+
+
+def test_frame_stem_ablation_blinds_only_the_stem_and_reports_both(demos, tmp_path):
+    ablation = _benchmark_module("frame_stem_ablation")
+    config = _config(model_overrides={"frame_stem_downsample": 8})
+    Trainer(DemoData(demos), tmp_path, config, progress=False).run()
+    path = str(tmp_path / MODEL_ZIP)
+    model = load_model(path)
+    frames = [torch.randint(0, 256, (2, 32, 32, 3)).float() for _ in range(2)]
+    stem = model.policy.world_model.frame_stem
+    assert not torch.allclose(stem(frames[0]), stem(frames[1]))
+    ablation.blind_stem(model)
+    torch.testing.assert_close(stem(frames[0]), stem(frames[1]))  # every frame it gets is grey
+    records = ablation.ablation_records(path, episodes=10)
+    assert [(r["stem_input"], r["episodes"]) for r in records] == [("frames", 10), ("grey", 10)]
+    assert all(0 <= r["sr"] <= 100 and set(r["classes"]) for r in records)
+    assert "| frames |" in ablation.format_markdown(records) and "| grey |" in ablation.format_markdown(records)
+    Trainer(DemoData(demos), tmp_path / "plain", _config(), progress=False).run()
+    with pytest.raises(ValueError, match="no frame stem"):
+        ablation.ablation_records(str(tmp_path / "plain" / MODEL_ZIP), episodes=2)
 
 
 def test_tokenizer_objects_recovery_by_hand():
