@@ -14,7 +14,7 @@ import os
 import numpy as np
 import torch
 
-from sb3_worldvln.envs.geometry import to_local
+from sb3_worldvln.envs.geometry import rotate_xy, to_local
 from sb3_worldvln.envs.tasks import make_episode
 from sb3_worldvln.model.tokenizer import VideoTokenizer
 from sb3_worldvln.sft.demos import MANIFEST
@@ -97,13 +97,9 @@ def goal_in_body_frame(goal: np.ndarray, pose: np.ndarray) -> np.ndarray:
 
     :param goal, pose: (N, 4) poses (x, y, z in metres, yaw in radians) in one frame.
     """
-    offset = goal[:, :3] - pose[:, :3]
-    cos, sin = np.cos(pose[:, 3]), np.sin(pose[:, 3])
-    forward = cos * offset[:, 0] + sin * offset[:, 1]
-    left = cos * offset[:, 1] - sin * offset[:, 0]
-    turn = goal[:, 3] - pose[:, 3]
-    return np.stack([forward / GOAL_SCALE_M, left / GOAL_SCALE_M, offset[:, 2] / GOAL_SCALE_M,
-                     np.sin(turn), np.cos(turn)], 1).astype(np.float32)
+    offset = rotate_xy(goal[:, :3] - pose[:, :3], -pose[:, 3])  # forward, left, up
+    turn = goal[:, 3:] - pose[:, 3:]
+    return np.concatenate([offset / GOAL_SCALE_M, np.sin(turn), np.cos(turn)], 1).astype(np.float32)
 
 
 def demo_goals(data: DemoData) -> np.ndarray:

@@ -2,7 +2,6 @@ import json
 from dataclasses import asdict
 
 import pytest
-import torch as th
 
 pytest.importorskip("highway_env")
 
@@ -11,15 +10,6 @@ from sb3_worldvln.bench import highway  # noqa: E402
 PARKING = "worldvln/ParkingInstruct-v0"
 TINY = dict(timesteps=8, n_envs=4, group_size=4, n_steps=2, batch_size=4, n_epochs=1, eval_episodes=2,
             height=16, width=16)
-
-
-@pytest.fixture
-def one_thread():
-    """One torch thread, as the benchmark runs (tiny models are slower with more on a busy machine)."""
-    before = th.get_num_threads()
-    th.set_num_threads(1)
-    yield
-    th.set_num_threads(before)
 
 
 @pytest.mark.parametrize("algo", ["grpo", "ppo", "expert"])

@@ -1,17 +1,8 @@
 import json
 
 import pytest
-import torch
 
 from sb3_worldvln.cli import main
-
-
-@pytest.fixture
-def one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
 
 
 def test_policy_bench_records_each_preset_and_batch_with_its_overrides(tmp_path, one_thread):
