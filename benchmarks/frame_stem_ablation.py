@@ -39,13 +39,13 @@ def ablation_records(model_path: str, episodes: int | None = None) -> list[dict]
     """Two records for one model zip, the stem seeing and blind: SR, NE and per-class SR (percent) on
     the first ``episodes`` test episodes (class-balanced; all by default), Fixed instructions,
     deterministic actions."""
+    model = load_model(model_path)
+    if model.policy.world_model.frame_stem is None:
+        raise ValueError(f"{model_path}: the model has no frame stem (frame_stem_downsample=0)")
     records = []
     for stem_input in ("frames", "grey"):
-        model = load_model(model_path)
-        if stem_input == "grey":
+        if stem_input == "grey":  # the same weights, now seeing grey
             blind_stem(model)
-        elif model.policy.world_model.frame_stem is None:
-            raise ValueError(f"{model_path}: the model has no frame stem (frame_stem_downsample=0)")
         summary = evaluate(SB3Policy(model), "uavflow", "test", "fixed", episodes=episodes, progress=False,
                            **model_env_config(model)).summary()
         records.append({"model": model_path, "stem_input": stem_input, "episodes": summary["episodes"],
