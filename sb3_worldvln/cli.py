@@ -20,6 +20,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "fly": ("sb3_worldvln.fly", "fly a policy on a real or simulated (--dry-run) vehicle over MAVLink"),
     "sim-vehicle": ("sb3_worldvln.envs.mavlink.sim_cli", "run a simulated PX4/ArduPilot MAVLink vehicle"),
     "eval": ("sb3_worldvln.eval_cli", "evaluate a model or baseline on a split: paper tables, JSON, markdown"),
+    "average": ("sb3_worldvln.average", "average the policy weights of snapshots of one run into one zip"),
     "zoo": ("sb3_worldvln.zoo", "rl_zoo3 train / enjoy (and -optimize) with GRPO registered"),
 }
 

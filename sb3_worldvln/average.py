@@ -1,0 +1,86 @@
+"""Weight averaging of snapshots of one run (``sb3-worldvln average``).
+
+The uniform mean of the policy weights of several snapshots of one training run (stochastic weight
+averaging after the fact, Izmailov et al. 2018). Stage 1's test SR swings by several points between
+snapshots minutes apart; their average sits between them in weight space and scored above every one
+of them on both UAVFlow val and test in the runs measured (README, "Averaging the snapshots").
+
+Only snapshots that share a basin average to a working model: two runs of the same config from the
+same seed that differ in one loss weight averaged to 13% SR. So this is for one run's snapshots
+(``model_<M>min.zip`` and ``model.zip`` of ``sb3-worldvln sft --snapshot-minutes``), not a model soup.
+"""
+
+from __future__ import annotations
+
+import argparse
+import io
+import os
+
+import torch
+
+from sb3_worldvln.checkpoints import load_model
+from sb3_worldvln.io import atomic_write_bytes
+
+
+def average_state_dicts(states: list[dict[str, torch.Tensor]]) -> dict[str, torch.Tensor]:
+    """Uniform mean of floating-point tensors (accumulated in float64); other tensors (integer
+    counters, code ids) are taken from the last state, the newest snapshot by convention.
+
+    :raises ValueError: for fewer than two states, or states whose keys or shapes differ (naming the
+        first differing entry): they are not snapshots of one architecture.
+    """
+    if len(states) < 2:
+        raise ValueError(f"need at least 2 snapshots to average, got {len(states)}")
+    reference = states[-1]
+    for index, state in enumerate(states[:-1]):
+        if state.keys() != reference.keys():
+            differing = sorted(state.keys() ^ reference.keys())
+            raise ValueError(f"snapshot {index} has different parameters than the last one "
+                             f"(first differing: {differing[0]!r}); not snapshots of one architecture")
+        for name, value in state.items():
+            if value.shape != reference[name].shape:
+                raise ValueError(f"snapshot {index}: {name!r} has shape {tuple(value.shape)}, the last "
+                                 f"snapshot {tuple(reference[name].shape)}; not snapshots of one architecture")
+    averaged = {}
+    for name, last in reference.items():
+        if last.is_floating_point():
+            total = sum(state[name].to(torch.float64) for state in states)
+            averaged[name] = (total / len(states)).to(last.dtype)
+        else:
+            averaged[name] = last.clone()
+    return averaged
+
+
+def average_models(paths: list[str], device: str = "cpu"):
+    """Load the SB3 zips at ``paths`` and return the last one with its policy weights replaced by the
+    mean of all of them (its optimizer state and hyperparameters are the last snapshot's).
+
+    :raises ValueError: for fewer than two paths, or models of different algorithms or policies.
+    """
+    if len(paths) < 2:
+        raise ValueError(f"need at least 2 snapshots to average, got {len(paths)}: {paths}")
+    models = [load_model(path, device=device) for path in paths]
+    last = models[-1]
+    for path, model in zip(paths, models):
+        if type(model) is not type(last) or type(model.policy) is not type(last.policy):
+            raise ValueError(f"{path!r} is a {type(model).__name__} with {type(model.policy).__name__}, "
+                             f"{paths[-1]!r} a {type(last).__name__} with {type(last.policy).__name__}")
+    last.policy.load_state_dict(average_state_dicts([model.policy.state_dict() for model in models]))
+    return last
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("models", nargs="+", metavar="ZIP",
+                        help="snapshots of one run (e.g. runs/x/model_90min.zip runs/x/model.zip); the "
+                             "last one gives the saved model everything but the policy weights")
+    parser.add_argument("--out", required=True, help="zip to write (written atomically)")
+    parser.add_argument("--device", default="cpu")
+
+
+def run(args: argparse.Namespace) -> int:
+    model = average_models(args.models, device=args.device)
+    buffer = io.BytesIO()
+    model.save(buffer)
+    atomic_write_bytes(args.out, buffer.getvalue())
+    print(f"[average] {len(args.models)} snapshots -> {os.path.abspath(args.out)}")
+    return 0
