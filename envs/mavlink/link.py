@@ -200,10 +200,15 @@ class MAVLinkLink:
 
     # ------------------------------------------------------------------ setpoints
     def start_streaming(self) -> None:
-        """Stream setpoints holding the current measured pose (PX4 needs the stream before OFFBOARD)."""
-        pose = self.state.pose_ned
-        if not np.isfinite(pose).all():
-            raise RuntimeError("no position telemetry yet: cannot start streaming setpoints")
+        """Stream setpoints holding the current measured pose (PX4 needs the stream before OFFBOARD).
+
+        Waits up to ``connect_timeout_s`` for the first position: :meth:`connect` returns on the
+        first HEARTBEAT, and the first LOCAL_POSITION_NED can come after it.
+
+        :raises CommandError: no position telemetry within that time.
+        """
+        pose = self.wait_for(lambda s: np.isfinite(s.pose_ned).all(), self.config.connect_timeout_s,
+                             "position telemetry before streaming setpoints").pose_ned
         with self._lock:
             self._goal, self._sp, self._speed = pose.copy(), pose.copy(), 0.0
             self._streaming = True

@@ -44,6 +44,18 @@ def test_unreachable_vehicle_times_out_in_bounded_time(free_port):
     assert not link.alive
 
 
+def test_streaming_waits_for_position_then_fails_in_bounded_time(free_port):
+    # connect() returns on the first HEARTBEAT; the first position can come later (a CI failure
+    # showed it), so start_streaming waits for it instead of failing at once.
+    link = MAVLinkLink(LinkConfig(uri=f"udpout://127.0.0.1:{free_port}", connect_timeout_s=0.3))
+    t0 = time.monotonic()
+    with pytest.raises(CommandError, match="position telemetry"):
+        link.start_streaming()
+    assert 0.3 <= time.monotonic() - t0 < 1.0
+    assert not link.streaming
+    link.close()
+
+
 def test_unreachable_tcp_and_missing_serial(free_port):
     t0 = time.monotonic()
     with pytest.raises(ConnectionError, match="cannot open"):
