@@ -2,8 +2,8 @@
 
 The uniform mean of the policy weights of several snapshots of one training run (stochastic weight
 averaging after the fact, Izmailov et al. 2018). Stage 1's test SR swings by several points between
-snapshots minutes apart; their average sits between them in weight space and scored above every one
-of them on both UAVFlow val and test in the runs measured (README, "Averaging the snapshots").
+snapshots minutes apart; their average sits between them in weight space and scored at or above every
+one of them on both UAVFlow val and test in the runs measured (README, "Averaging the snapshots").
 
 Only snapshots that share a basin average to a working model: two runs of the same config from the
 same seed that differ in one loss weight averaged to 13% SR. So this is for one run's snapshots
@@ -13,13 +13,12 @@ same seed that differ in one loss weight averaged to 13% SR. So this is for one 
 from __future__ import annotations
 
 import argparse
-import io
 import os
 
 import torch
 
 from sb3_worldvln.checkpoints import load_model
-from sb3_worldvln.io import atomic_write_bytes
+from sb3_worldvln.io import atomic_save_model
 
 
 def average_state_dicts(states: list[dict[str, torch.Tensor]]) -> dict[str, torch.Tensor]:
@@ -78,9 +77,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    model = average_models(args.models, device=args.device)
-    buffer = io.BytesIO()
-    model.save(buffer)
-    atomic_write_bytes(args.out, buffer.getvalue())
+    atomic_save_model(average_models(args.models, device=args.device), args.out)
     print(f"[average] {len(args.models)} snapshots -> {os.path.abspath(args.out)}")
     return 0

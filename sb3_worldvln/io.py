@@ -31,6 +31,15 @@ def atomic_write_text(path: str | os.PathLike, text: str) -> None:
     atomic_write_bytes(path, text.encode("utf-8"))
 
 
+def atomic_save_model(model, path: str | os.PathLike) -> None:
+    """Write an SB3 model's zip (``model.save``) atomically: a crash never leaves a truncated zip."""
+    import io
+
+    buffer = io.BytesIO()
+    model.save(buffer)
+    atomic_write_bytes(path, buffer.getvalue())
+
+
 def atomic_write_png(path: str | os.PathLike, rgb) -> None:
     """Write an (H, W, 3) uint8 RGB image as PNG, atomically."""
     import cv2

@@ -44,7 +44,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from sb3_worldvln.io import atomic_write_bytes, atomic_write_text
+from sb3_worldvln.io import atomic_save_model, atomic_write_bytes, atomic_write_text
 from sb3_worldvln.model.action_decoder import VideoActionTeacher, alignment_loss
 from sb3_worldvln.model.config import WorldVLNConfig
 from sb3_worldvln.model.tokenizer import tokenizer_differences
@@ -610,9 +610,7 @@ class Trainer:
     def save_model(self, path: str) -> None:
         """Write the SB3 model zip atomically (a crash never leaves a truncated zip)."""
         self.policy.set_training_mode(False)
-        buffer = io.BytesIO()
-        self.model.save(buffer)
-        atomic_write_bytes(path, buffer.getvalue())
+        atomic_save_model(self.model, path)
         self.policy.set_training_mode(self.state["phase"] != "done")
 
     def _final(self) -> None:
