@@ -34,7 +34,7 @@ from typing import Any
 
 import numpy as np
 
-from sb3_worldvln.io import atomic_write_text
+from sb3_worldvln.io import atomic_save_model, atomic_write_text
 
 METHODS = ("sft", "sft_grpo", "fullseq_sft", "fullseq_grpo", "direct_sft", "direct_grpo", "ppo_mlp",
            "ppo_mlp_bc", "ppo_worldvln")
@@ -255,7 +255,7 @@ class Comparison:
             curve = self._rl(model, timesteps, offset)
             env_segments = offset + model.num_timesteps
         final = self._evaluate(model, config.eval_split, config.eval_episodes)
-        model.save(os.path.join(run_dir, "model.zip"))
+        atomic_save_model(model, os.path.join(run_dir, "model.zip"))
         wall = time.perf_counter() - start - self.eval_seconds + stage1_seconds
         result = {"method": method, "seed": seed, "env_segments": int(env_segments), "curve": curve,
                   "wall_s": wall, **final}
