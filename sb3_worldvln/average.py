@@ -40,14 +40,53 @@ def average_state_dicts(states: list[dict[str, torch.Tensor]]) -> dict[str, torc
             if value.shape != reference[name].shape:
                 raise ValueError(f"snapshot {index}: {name!r} has shape {tuple(value.shape)}, the last "
                                  f"snapshot {tuple(reference[name].shape)}; not snapshots of one architecture")
-    averaged = {}
-    for name, last in reference.items():
-        if last.is_floating_point():
-            total = sum(state[name].to(torch.float64) for state in states)
-            averaged[name] = (total / len(states)).to(last.dtype)
-        else:
-            averaged[name] = last.clone()
-    return averaged
+    running = WeightAverage()
+    for state in states:
+        running.add(state)
+    return running.mean(reference)
+
+
+class WeightAverage:
+    """Uniform running mean of state dicts of one architecture (stage 1's online weight average).
+
+    Floating-point tensors are summed in float64, so a mean over thousands of samples loses nothing
+    to float32 rounding; other tensors (integer counters, code ids) are not averaged and come from the
+    state :meth:`mean` is given. It does not check keys or shapes: :func:`average_state_dicts` does, for
+    zips from disk; the trainer adds states of its own policy.
+    """
+
+    def __init__(self) -> None:
+        self.sums: dict[str, torch.Tensor] = {}
+        self.count = 0
+
+    def add(self, state: dict[str, torch.Tensor]) -> None:
+        """Add one state (its tensors are read, not kept)."""
+        for name, value in state.items():
+            if value.is_floating_point():
+                value = value.detach().to(torch.float64)
+                if name in self.sums:
+                    self.sums[name] += value
+                else:
+                    self.sums[name] = value.clone()
+        self.count += 1
+
+    def mean(self, like: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """The mean as a state dict with the keys and dtypes of ``like``, whose non-floating tensors
+        it copies.
+
+        :raises ValueError: before the first :meth:`add`.
+        """
+        if not self.count:
+            raise ValueError("the weight average holds no state yet")
+        return {name: (self.sums[name] / self.count).to(value.dtype) if value.is_floating_point()
+                else value.clone() for name, value in like.items()}
+
+    def state_dict(self) -> dict:
+        """For checkpoints: ``{"sums", "count"}``."""
+        return {"sums": self.sums, "count": self.count}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.sums, self.count = dict(state["sums"]), int(state["count"])
 
 
 def average_models(paths: list[str], device: str = "cpu"):

@@ -92,6 +92,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--snapshot-minutes", type=float, nargs="+", default=(), metavar="M",
                         help="also save OUT/model_{M}min.zip after M minutes of training (a learning curve "
                              "from one run; pair a long run with small --*-share values)")
+    parser.add_argument("--average-from-minutes", type=float, default=None, metavar="M",
+                        help="from M minutes of training on, keep a running mean of the policy weights and "
+                             "save it as every model (the run's own weights as <name>_raw.zip)")
+    parser.add_argument("--average-every", type=int, default=SFTConfig.average_every, metavar="N",
+                        help="main steps between samples of the weight average (default: %(default)s)")
     for phase in ("tokenizer", "teacher", "align"):
         parser.add_argument(f"--{phase}-share", type=float, default=getattr(SFTConfig, f"{phase}_share"),
                             help=f"share of --minutes for the {phase} phase (default: %(default)s)")
@@ -129,6 +134,7 @@ def run(args: argparse.Namespace) -> int:
         tokenizer_keep_best=not args.tokenizer_last, tokenizer_from=args.tokenizer_from,
         eval_every_minutes=args.eval_every, eval_episodes=args.eval_episodes, final_eval_episodes=args.final_eval,
         checkpoint_minutes=args.checkpoint_minutes, snapshot_minutes=tuple(args.snapshot_minutes),
+        average_from_minutes=args.average_from_minutes, average_every=args.average_every,
         tokenizer_share=args.tokenizer_share, teacher_share=args.teacher_share, align_share=args.align_share,
         seed=args.seed,
     )

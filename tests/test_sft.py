@@ -17,7 +17,7 @@ from sb3_worldvln.envs.vec_env import AerialVLNVecEnv
 from sb3_worldvln.eval_cli import load_model
 from sb3_worldvln.sft import DemoData, SFTConfig, Trainer, collect_demonstrations, observation_frames
 from sb3_worldvln.sft.data import GOAL_SCALE_M, demo_goals, goal_in_body_frame
-from sb3_worldvln.sft.train import CHECKPOINT, MODEL_ZIP, TOKENIZER_ZIP, snapshot_path
+from sb3_worldvln.sft.train import CHECKPOINT, MODEL_ZIP, TOKENIZER_ZIP, raw_path, snapshot_path
 
 ENV = dict(height=32, width=32)
 
@@ -433,6 +433,44 @@ def test_snapshots_save_the_policy_at_their_training_minutes(demos, tmp_path):
     stamp = os.stat(snapshot_path(tmp_path, 1e-4)).st_mtime_ns
     Trainer(DemoData(demos), tmp_path, _config(snapshot_minutes=marks), progress=False).run(resume=True)
     assert os.stat(snapshot_path(tmp_path, 1e-4)).st_mtime_ns == stamp
+
+
+def test_weight_average_is_the_saved_model_and_resumes(demos, tmp_path):
+    # Samples at main steps 2 and 4 of 5: model.zip holds their mean, model_raw.zip the step-5 weights.
+    config = _config(max_steps=dict(tokenizer=2, main=5), average_from_minutes=0, average_every=2)
+    trainer = Trainer(DemoData(demos), tmp_path, config, progress=False)
+    samples = []
+    add = trainer.weight_average.add
+    trainer.weight_average.add = lambda state: (samples.append({k: v.clone() for k, v in state.items()}), add(state))
+    model = trainer.run()
+    assert len(samples) == trainer.report["weight_average_samples"] == 2
+    raw = PPO.load(raw_path(tmp_path / MODEL_ZIP), device="cpu").policy.state_dict()
+    saved = PPO.load(tmp_path / MODEL_ZIP, device="cpu").policy.state_dict()
+    moved = [name for name, value in samples[0].items()
+             if value.is_floating_point() and not torch.equal(value, samples[1][name])]
+    assert moved  # the main phase trained between the samples, so the mean differs from each
+    for name in moved:
+        expected = (samples[0][name].double() + samples[1][name].double()) / 2
+        torch.testing.assert_close(saved[name], expected.to(saved[name].dtype))
+        torch.testing.assert_close(model.policy.state_dict()[name], saved[name])  # returned = saved
+        assert not torch.equal(raw[name], saved[name])
+    # The checkpoint holds the run's own weights and the average: two more steps add one sample.
+    resumed = Trainer(DemoData(demos), tmp_path, _config(max_steps=dict(tokenizer=2, main=7),
+                                                         average_from_minutes=0, average_every=2), progress=False)
+    resumed.run(resume=True)
+    assert resumed.weight_average.count == 3
+    assert resumed.report["weight_average_samples"] == 3
+
+
+def test_weight_average_off_or_not_reached_saves_the_run_weights(demos, tmp_path):
+    trainer = Trainer(DemoData(demos), tmp_path, _config(average_from_minutes=1e3), progress=False)
+    trainer.run()
+    assert trainer.report["weight_average_samples"] == 0
+    assert not os.path.exists(raw_path(tmp_path / MODEL_ZIP))
+    with pytest.raises(ValueError, match="average_from_minutes=-1"):
+        _config(average_from_minutes=-1)
+    with pytest.raises(ValueError, match="average_every=0"):
+        _config(average_every=0)
 
 
 def test_snapshot_curve_benchmark_evaluates_every_snapshot(demos, tmp_path):

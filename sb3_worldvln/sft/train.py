@@ -30,6 +30,7 @@ is a zip that ``PPO.load``, ``GRPO.load`` and ``GRPO(...).set_parameters`` read.
 
 from __future__ import annotations
 
+import contextlib
 import io
 import json
 import math
@@ -44,6 +45,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from sb3_worldvln.average import WeightAverage
 from sb3_worldvln.io import atomic_save_model, atomic_write_bytes, atomic_write_text
 from sb3_worldvln.model.action_decoder import VideoActionTeacher, alignment_loss
 from sb3_worldvln.model.config import WorldVLNConfig
@@ -113,6 +115,14 @@ class SFTConfig:
     :param snapshot_minutes: training minutes (all phases, evaluation excluded) at which a copy of the
         policy is saved as ``model_{m}min.zip`` (e.g. ``(10, 30, 60)`` in a 120-minute run: one run gives
         a learning curve). A mark the run reaches before its main phase is saved at the first main step.
+    :param average_from_minutes: training minutes (the clock of ``snapshot_minutes``) from which the
+        main phase keeps a uniform running mean of the policy weights, one sample every
+        ``average_every`` main steps (stochastic weight averaging, Izmailov et al. 2018; None: off).
+        Every model saved once it holds a sample (snapshots, ``model.zip``, the model returned) carries
+        the averaged weights, and the run's own weights go next to it as ``<name>_raw.zip``. Stage 1's
+        SR swings by several points between snapshots 15 minutes apart; the mean of one run's last four
+        snapshots scored at or above each of them (README, "Averaging the snapshots").
+    :param average_every: main steps between samples of the weight average.
     :param log_every: steps between tensorboard / progress-bar updates.
     :param seed: torch and batch sampling seed.
     """
@@ -145,6 +155,8 @@ class SFTConfig:
     final_eval_episodes: int = 0
     checkpoint_minutes: float = 5.0
     snapshot_minutes: tuple[float, ...] = ()
+    average_from_minutes: float | None = None
+    average_every: int = 25
     log_every: int = 10
     seed: int = 0
 
@@ -166,7 +178,7 @@ class SFTConfig:
             raise ValueError(f"lr_schedule={self.lr_schedule!r} is not valid; choose one of {LR_SCHEDULES}")
         if not 0 <= self.lr_final_ratio <= 1:
             raise ValueError(f"lr_final_ratio={self.lr_final_ratio} is out of range; valid: [0, 1]")
-        for name in ("batch_size", "tokenizer_batch_size", "log_every"):
+        for name in ("batch_size", "tokenizer_batch_size", "log_every", "average_every"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name}={getattr(self, name)} must be >= 1")
         for name in ("lr", "tokenizer_lr", "grad_clip", "checkpoint_minutes"):
@@ -178,6 +190,8 @@ class SFTConfig:
         marks = self.snapshot_minutes = tuple(float(m) for m in self.snapshot_minutes)
         if any(not m > 0 for m in marks) or list(marks) != sorted(set(marks)):
             raise ValueError(f"snapshot_minutes={self.snapshot_minutes} must be positive and strictly increasing")
+        if self.average_from_minutes is not None and not self.average_from_minutes >= 0:
+            raise ValueError(f"average_from_minutes={self.average_from_minutes} must be >= 0 (None: no averaging)")
         if self.tokenizer_from is not None:
             self.tokenizer_from = os.fspath(self.tokenizer_from)
             if not os.path.isfile(self.tokenizer_from):
@@ -277,6 +291,7 @@ class Trainer:
         self.best_tokenizer: dict | None = None
         self.cache: TokenCache | None = None
         self.perturbed_rows: torch.Tensor | None = None  # (N_lat,) bool, set with the cache
+        self.weight_average = WeightAverage()  # of the main phase's policy weights, if averaging is on
         self.writer = None
         self.k_lat = self.mconfig.clip_latent_frames
 
@@ -304,6 +319,7 @@ class Trainer:
             "goal_head": None if self.goal_head is None else self.goal_head.state_dict(),
             "optimizers": {k: o.state_dict() for k, o in self.optimizers.items()},
             "best_tokenizer": self.best_tokenizer,
+            "weight_average": self.weight_average.state_dict(),
             "rng": self.rng.bit_generator.state,
             "torch_rng": torch.get_rng_state(),
         }
@@ -324,6 +340,8 @@ class Trainer:
         if self.goal_head is not None:
             self.goal_head.load_state_dict(payload["goal_head"])
         self.best_tokenizer = payload.get("best_tokenizer")  # absent from checkpoints of older versions
+        if payload.get("weight_average"):
+            self.weight_average.load_state_dict(payload["weight_average"])
         for name, opt_state in payload["optimizers"].items():
             self._optimizer(name).load_state_dict(opt_state)
         self.rng.bit_generator.state = payload["rng"]
@@ -354,6 +372,8 @@ class Trainer:
             self._final()
         finally:
             self.writer.close()
+        if self.weight_average.count:
+            self.policy.load_state_dict(self.weight_average.mean(self.policy.state_dict()))
         return self.model
 
     def _loop(self, phase: str, step_fn, samples_per_step: int, on_step=None) -> None:
@@ -492,7 +512,12 @@ class Trainer:
     def _phase_main(self) -> None:
         every = self.config.eval_every_minutes * 60
 
+        average_from = self.config.average_from_minutes
+
         def on_step():
+            if (average_from is not None and self.state["train_seconds"] >= average_from * 60
+                    and self.state["step"] % self.config.average_every == 0):
+                self.weight_average.add(self.policy.state_dict())
             if every and self.state["elapsed"] >= self.state.setdefault("next_eval", every):
                 self.state["next_eval"] += every
                 self.evaluate(self.config.eval_episodes)
@@ -608,14 +633,34 @@ class Trainer:
         return record
 
     def save_model(self, path: str) -> None:
-        """Write the SB3 model zip atomically (a crash never leaves a truncated zip)."""
+        """Write the SB3 model zip atomically (a crash never leaves a truncated zip). Once the weight
+        average holds a sample, ``path`` gets the averaged weights and :func:`raw_path` the run's own."""
         self.policy.set_training_mode(False)
-        atomic_save_model(self.model, path)
+        if self.weight_average.count:
+            atomic_save_model(self.model, raw_path(path))
+            with self._averaged_weights():
+                atomic_save_model(self.model, path)
+        else:
+            atomic_save_model(self.model, path)
         self.policy.set_training_mode(self.state["phase"] != "done")
+
+    @contextlib.contextmanager
+    def _averaged_weights(self):
+        """The policy holds the weight average inside the block (if it has a sample), its own after."""
+        if not self.weight_average.count:
+            yield
+            return
+        own = {name: value.clone() for name, value in self.policy.state_dict().items()}
+        self.policy.load_state_dict(self.weight_average.mean(own))
+        try:
+            yield
+        finally:
+            self.policy.load_state_dict(own)
 
     def _final(self) -> None:
         if self.config.final_eval_episodes:
-            self.evaluate(self.config.final_eval_episodes)
+            with self._averaged_weights():  # the final evaluation scores the model the run saves
+                self.evaluate(self.config.final_eval_episodes)
         self.save_checkpoint()
         self.save_model(os.path.join(self.out_dir, MODEL_ZIP))
         main = self.state["phase_stats"].get("main", {})
@@ -632,6 +677,7 @@ class Trainer:
             "tokenizer_kept": self.state.get("tokenizer_kept"),
             "history": self.state["history"],
             "snapshots": self.state.get("snapshots", []),
+            "weight_average_samples": self.weight_average.count,
         }
         atomic_write_text(os.path.join(self.out_dir, "history.json"), json.dumps(report, indent=1))
         self.report = report
@@ -640,6 +686,13 @@ class Trainer:
 def snapshot_path(out_dir: str | os.PathLike, minutes: float) -> str:
     """Where the snapshot taken after ``minutes`` of training lives: ``OUT/model_{minutes:g}min.zip``."""
     return os.path.join(os.fspath(out_dir), f"model_{minutes:g}min.zip")
+
+
+def raw_path(path: str | os.PathLike) -> str:
+    """Where :meth:`Trainer.save_model` puts the run's own weights when ``path`` gets the weight average:
+    ``model.zip`` -> ``model_raw.zip``."""
+    root, ext = os.path.splitext(os.fspath(path))
+    return f"{root}_raw{ext}"
 
 
 def supervised_pretrain(
