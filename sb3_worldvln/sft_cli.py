@@ -101,7 +101,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         parser.add_argument(f"--{phase}-share", type=float, default=getattr(SFTConfig, f"{phase}_share"),
                             help=f"share of --minutes for the {phase} phase (default: %(default)s)")
     parser.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt")
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seed", type=int, default=0, help="seed of training (and of the demonstrations, "
+                        "unless --demo-seed)")
+    parser.add_argument("--demo-seed", type=int, default=None,
+                        help="seed of the demonstration collection (default: --seed); set it to train "
+                             "several seeds on one --demos folder")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -122,7 +126,8 @@ def run(args: argparse.Namespace) -> int:
         except (OSError, ValueError) as error:
             raise SystemExit(f"sb3-worldvln sft: error: --tokenizer-from: {error}") from None
     demos = args.demos or os.path.join(args.out, "demos")
-    manifest = collect_demonstrations(args.suite, demos, args.episodes, seed=args.seed, n_envs=args.n_envs,
+    demo_seed = args.seed if args.demo_seed is None else args.demo_seed
+    manifest = collect_demonstrations(args.suite, demos, args.episodes, seed=demo_seed, n_envs=args.n_envs,
                                       noise_prob=args.noise_prob, noise_scale=args.noise_scale,
                                       instructions=args.instructions, height=args.height, width=args.width)
     print(f"[sft] demonstrations: {manifest['episodes']} episodes, {manifest['samples']} segments in {demos}")
