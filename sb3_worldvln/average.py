@@ -8,6 +8,7 @@ one of them on both UAVFlow val and test in the runs measured (README, "Averagin
 Only snapshots that share a basin average to a working model: two runs of the same config from the
 same seed that differ in one loss weight averaged to 13% SR. So this is for one run's snapshots
 (``model_<M>min.zip`` and ``model.zip`` of ``sb3-worldvln sft --snapshot-minutes``), not a model soup.
+:class:`WeightAverage` is the same mean kept online, during the run (``sft --average-from-minutes``).
 """
 
 from __future__ import annotations
