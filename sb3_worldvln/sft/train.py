@@ -638,9 +638,7 @@ class Trainer:
         self.policy.set_training_mode(False)
         if self.weight_average.count:
             atomic_save_model(self.model, raw_path(path))
-            with self._averaged_weights():
-                atomic_save_model(self.model, path)
-        else:
+        with self._averaged_weights():
             atomic_save_model(self.model, path)
         self.policy.set_training_mode(self.state["phase"] != "done")
 
