@@ -1,6 +1,17 @@
-"""Instruction tokenizer: hashed word ids and digit-by-digit numbers, with no fitted vocabulary.
+"""Instruction tokenizers: text -> fixed-length integer ids, numbers digit by digit.
 
-An instruction becomes a fixed-length vector of integer ids, ``(length,) int64``, 0 = padding:
+Two named, versioned tokenizers (:func:`get_tokenizer`); the name travels in the observation space
+(:class:`~sb3_worldvln.envs.spaces.InstructionIds`) and so in every model zip, and a policy refuses
+an env whose tokenizer it was not built for:
+
+* ``"hashed"`` (``hashed-v1``, the default): every word hashed into ``vocab_size`` ids, no fitted
+  vocabulary. Any word gets an id, but a word the model never trained on is an arbitrary one.
+* ``"glove"`` (``glove-v1``): a fixed vocabulary of 50,018 English words, the rows of the GloVe
+  6B 50-d table that ships with the model (``sb3_worldvln.model.text``), so a synonym the model never
+  saw in training still lands near its word. Words outside it become :data:`UNK_ID` and are reported
+  by :meth:`InstructionTokenizer.unknown_words`. Built by ``tools/build_glove_table.py``.
+
+Both share the pieces and the reserved ids. An instruction becomes ``(length,) int64``, 0 = padding:
 
 * Text is lowercased, then split into pieces: runs of letters (words), single digits, and single
   punctuation characters. ``"Fly 3.5 m to the red car's left."`` splits into
@@ -24,8 +35,11 @@ built-in grammars, 3 pairs share an id at vocab_size 4096 and none at 16384.
 
 from __future__ import annotations
 
+import functools
+import hashlib
 import re
 import zlib
+from pathlib import Path
 
 import numpy as np
 
@@ -116,24 +130,125 @@ def piece_id(piece: str, vocab_size: int) -> int:
     return UNK_ID
 
 
-def tokenize(text: str, length: int, vocab_size: int) -> np.ndarray:
+def tokenize(text: str, length: int, vocab_size: int, tokenizer: str = "hashed-v1") -> np.ndarray:
     """Token ids of ``text``, padded with 0 or truncated to ``length``.
 
     :param text: the instruction, any case.
     :param length: L, number of ids returned (>= 1).
-    :param vocab_size: ids lie in ``[0, vocab_size)``; at least :data:`MIN_VOCAB_SIZE`, so that
-        words have room beside the :data:`NUM_RESERVED` reserved ids.
+    :param vocab_size: ids of the hashed tokenizer lie in ``[0, vocab_size)``; at least
+        :data:`MIN_VOCAB_SIZE`, so that words have room beside the :data:`NUM_RESERVED` reserved ids.
+        A vocabulary tokenizer ignores it.
+    :param tokenizer: the tokenizer's name (:func:`get_tokenizer`).
     :return: ``(length,) int64``; the first ``min(length, n_pieces)`` entries are the piece ids,
         the rest :data:`PAD_ID`.
     """
-    if not isinstance(length, (int, np.integer)) or length < 1:
-        raise ValueError(f"length={length!r} must be an integer >= 1")
-    if not isinstance(vocab_size, (int, np.integer)) or vocab_size < MIN_VOCAB_SIZE:
-        raise ValueError(
-            f"vocab_size={vocab_size!r} is too small; it must be an integer >= {MIN_VOCAB_SIZE} "
-            f"({NUM_RESERVED} reserved ids for padding, digits and punctuation, the rest for hashed words)"
-        )
-    ids = np.zeros(length, dtype=np.int64)
-    pieces = split(text)[:length]
-    ids[: len(pieces)] = [piece_id(p, vocab_size) for p in pieces]
-    return ids
+    return get_tokenizer(tokenizer, vocab_size).encode(text, length)
+
+
+HASHED = "hashed-v1"
+GLOVE = "glove-v1"
+TOKENIZER_ALIASES = {"hashed": HASHED, "glove": GLOVE}
+"""Short names accepted wherever a tokenizer is chosen -> the versioned name recorded in spaces."""
+GLOVE_VOCABULARY_PATH = Path(__file__).parent / "data" / "glove_vocabulary.txt"
+GLOVE_VOCABULARY_SHA256 = "83a7d382185cbd2085f74ec5beae632ff862539c27f4b0f0f872a2db8abba4f1"
+"""Digest of the ``glove-v1`` word list; the model's table pins the same list."""
+
+
+class InstructionTokenizer:
+    """Turns instructions into ids of one fixed scheme; :func:`get_tokenizer` makes one.
+
+    :ivar name: versioned name (``"hashed-v1"``, ``"glove-v1"``), recorded in the observation space.
+    :ivar vocab_size: ids lie in ``[0, vocab_size)``.
+    """
+
+    name: str
+    vocab_size: int
+
+    def word_ids(self, words: list[str]) -> list[int]:
+        """Ids of lowercase words (runs of letters)."""
+        raise NotImplementedError
+
+    def encode(self, text: str, length: int) -> np.ndarray:
+        """``(length,) int64`` ids of ``text``, padded with :data:`PAD_ID` or truncated."""
+        if not isinstance(length, (int, np.integer)) or length < 1:
+            raise ValueError(f"length={length!r} must be an integer >= 1")
+        pieces = split(text)[:length]
+        ids = np.zeros(length, dtype=np.int64)
+        words = [p for p in pieces if p[0].isalpha()]
+        word_ids = iter(self.word_ids(words))
+        ids[: len(pieces)] = [next(word_ids) if p[0].isalpha() else piece_id(p, self.vocab_size) for p in pieces]
+        return ids
+
+    def unknown_words(self, text: str) -> list[str]:
+        """Words of ``text`` this tokenizer has no id of its own for, in order, without repeats."""
+        return []
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}({self.name!r}, vocab_size={self.vocab_size})"
+
+
+class HashedTokenizer(InstructionTokenizer):
+    """``hashed-v1``: CRC-32 word ids in ``[NUM_RESERVED, vocab_size)``; never an unknown word."""
+
+    name = HASHED
+
+    def __init__(self, vocab_size: int = 4096) -> None:
+        if not isinstance(vocab_size, (int, np.integer)) or vocab_size < MIN_VOCAB_SIZE:
+            raise ValueError(
+                f"vocab_size={vocab_size!r} is too small; it must be an integer >= {MIN_VOCAB_SIZE} "
+                f"({NUM_RESERVED} reserved ids for padding, digits and punctuation, the rest for hashed words)"
+            )
+        self.vocab_size = int(vocab_size)
+
+    def word_ids(self, words: list[str]) -> list[int]:
+        return [word_id(w, self.vocab_size) for w in words]
+
+
+class VocabularyTokenizer(InstructionTokenizer):
+    """A fixed word list: word ``i`` of the list has id ``NUM_RESERVED + i``, others :data:`UNK_ID`.
+
+    :param name: versioned name of the list.
+    :param words: the vocabulary, lowercase, no repeats.
+    """
+
+    def __init__(self, name: str, words: list[str]) -> None:
+        self.name = name
+        self.ids = {w: NUM_RESERVED + i for i, w in enumerate(words)}
+        if len(self.ids) != len(words):
+            raise ValueError(f"vocabulary {name!r} repeats words")
+        self.vocab_size = NUM_RESERVED + len(words)
+
+    def word_ids(self, words: list[str]) -> list[int]:
+        return [self.ids.get(w, UNK_ID) for w in words]
+
+    def unknown_words(self, text: str) -> list[str]:
+        pieces = [p for p in split(text) if p[0].isalpha() and p not in self.ids]
+        return list(dict.fromkeys(pieces))
+
+
+@functools.cache
+def _glove_tokenizer() -> VocabularyTokenizer:
+    data = GLOVE_VOCABULARY_PATH.read_bytes()
+    if hashlib.sha256(data).hexdigest() != GLOVE_VOCABULARY_SHA256:
+        raise RuntimeError(f"{GLOVE_VOCABULARY_PATH.name} does not match {GLOVE}; reinstall sb3-worldvln")
+    return VocabularyTokenizer(GLOVE, data.decode("utf-8").split())
+
+
+def canonical_tokenizer_name(name: str) -> str:
+    """``"hashed"`` / ``"hashed-v1"`` -> ``"hashed-v1"`` (and so on); ValueError for an unknown name."""
+    canonical = TOKENIZER_ALIASES.get(name, name)
+    if canonical not in TOKENIZER_ALIASES.values():
+        valid = sorted({*TOKENIZER_ALIASES, *TOKENIZER_ALIASES.values()})
+        raise ValueError(f"tokenizer={name!r} is not one of {valid}")
+    return canonical
+
+
+def get_tokenizer(name: str = HASHED, vocab_size: int = 4096) -> InstructionTokenizer:
+    """The tokenizer called ``name`` (a short or versioned name, see :data:`TOKENIZER_ALIASES`).
+
+    :param vocab_size: size of the hashed vocabulary; a vocabulary tokenizer has its own fixed size
+        and ignores it.
+    """
+    if canonical_tokenizer_name(name) == HASHED:
+        return HashedTokenizer(vocab_size)
+    return _glove_tokenizer()

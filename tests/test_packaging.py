@@ -38,3 +38,11 @@ def test_every_source_folder_is_listed(wheel):
         installed = ("sb3_worldvln/envs" / rel.relative_to("envs")) if rel.parts[0] == "envs" else rel
         assert str(installed) in names, f"{rel} is not in the wheel: list its package in setup.cfg"
     assert "sb3_worldvln/envs/core.py" in names and "sb3_worldvln/py.typed" in names
+
+
+def test_the_pretrained_text_data_ships_in_the_wheel(wheel):
+    """The glove tokenizer's word list and the model's GloVe table are read from the installed package."""
+    names = set(wheel.namelist())
+    assert "sb3_worldvln/envs/data/glove_vocabulary.txt" in names
+    assert "sb3_worldvln/model/data/glove_6b_50d.npy" in names
+    assert wheel.getinfo("sb3_worldvln/model/data/glove_6b_50d.npy").file_size == 5_005_128
