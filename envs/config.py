@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass, fields
 
+from sb3_worldvln.envs.text import canonical_tokenizer_name
+
 SUITES = ("uavflow", "indoor")
 SPLITS = ("train", "val", "test")
 
@@ -22,7 +24,10 @@ class InterfaceConfig:
     :param step_m: metres per unit of normalised translation action, per waypoint.
     :param step_yaw_deg: degrees per unit of normalised yaw action, per waypoint.
     :param instruction_len: L, token ids per instruction (padded / truncated; 4 to 1024).
-    :param vocab_size: size of the hashed sub-word vocabulary (64 to 2**24).
+    :param vocab_size: size of the hashed sub-word vocabulary (64 to 2**24); a vocabulary tokenizer
+        has its own fixed size and ignores it.
+    :param tokenizer: instruction tokenizer, ``"hashed"`` (default) or ``"glove"`` (a fixed English
+        vocabulary matching the model's pretrained GloVe table); see ``sb3_worldvln.envs.text``.
     :param stop_translation_m, stop_yaw_deg: a segment whose every waypoint moves less than both
         ends the episode (the benchmarks' near-zero-motion stop).
     """
@@ -36,6 +41,7 @@ class InterfaceConfig:
     step_yaw_deg: float = 15.0
     instruction_len: int = 48
     vocab_size: int = 4096
+    tokenizer: str = "hashed"
     stop_translation_m: float = 0.03
     stop_yaw_deg: float = 1.0
 
@@ -47,6 +53,7 @@ class InterfaceConfig:
         _check_range("max_segments", self.max_segments, 1, 10_000)
         _check_range("instruction_len", self.instruction_len, 4, 1024)
         _check_range("vocab_size", self.vocab_size, 64, 1 << 24)
+        canonical_tokenizer_name(self.tokenizer)
         for name in ("step_m", "step_yaw_deg", "stop_translation_m", "stop_yaw_deg"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name}={getattr(self, name)!r} must be > 0")

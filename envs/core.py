@@ -20,7 +20,7 @@ from sb3_worldvln.envs.render import Renderer
 from sb3_worldvln.envs.scene import SceneBatch
 from sb3_worldvln.envs.spaces import ACTION_DIM
 from sb3_worldvln.envs.tasks import Episode, get_scene, make_episode
-from sb3_worldvln.envs.text import tokenize
+from sb3_worldvln.envs.text import get_tokenizer
 
 # Train episode ids drawn when a reset names none.
 _TRAIN_ID_RANGE = 2**31 - 1
@@ -60,6 +60,7 @@ class SimulatorCore:
         self.default_instructions = instructions
         self._grammars: dict[str, InstructionGrammar] = {}
         self._grammar(instructions)  # fail early on a bad user file
+        self.tokenizer = get_tokenizer(config.tokenizer, config.vocab_size)
         self.renderer = Renderer(config.height, config.width, config.fov_deg, config.camera_pitch_deg)
         self.step_scale = np.array([config.step_m] * 3 + [np.deg2rad(config.step_yaw_deg)])
         self.slots: list[_Slot | None] = [None] * num_slots
@@ -107,7 +108,7 @@ class SimulatorCore:
                 expert_path=np.zeros((0, 4)),  # filled below, for all slots in one batch
                 pose=episode.start.copy(),
                 trajectory=[episode.start.copy()],
-                instruction=tokenize(text, self.config.instruction_len, self.config.vocab_size),
+                instruction=self.tokenizer.encode(text, self.config.instruction_len),
                 text=text,
             )
             self._scene_seeds[i] = episode.scene_seed

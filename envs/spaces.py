@@ -3,8 +3,12 @@ so that a policy trained in simulation loads and runs unchanged on a real vehicl
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 from gymnasium import spaces
+
+from sb3_worldvln.envs.text import HASHED, canonical_tokenizer_name, get_tokenizer
 
 STATE_DIM = 6
 ACTION_DIM = 4
@@ -12,12 +16,44 @@ ACTION_DIM = 4
 STATE_BOUND = 1e4
 
 
+class InstructionIds(spaces.Box):
+    """``Box(0, vocab_size - 1, (L,), int64)`` of instruction token ids that also names the tokenizer
+    that made them (``tokenizer``, a versioned name from ``sb3_worldvln.envs.text``).
+
+    The name is part of equality, so SB3's space checks (``load(..., env=...)``, ``set_env``) refuse
+    an env whose ids mean other words, and it is pickled into every model zip. A plain ``Box`` (a zip
+    saved before tokenizers were named) compares as ``hashed-v1``.
+    """
+
+    def __init__(self, vocab_size: int, length: int, tokenizer: str = HASHED) -> None:
+        super().__init__(0, vocab_size - 1, (length,), np.int64)
+        self.tokenizer = canonical_tokenizer_name(tokenizer)
+
+    def __eq__(self, other: Any) -> bool:
+        return super().__eq__(other) and instruction_tokenizer(other) == self.tokenizer
+
+    def __repr__(self) -> str:
+        return f"InstructionIds({int(self.high.flat[0]) + 1}, {self.shape[0]}, tokenizer={self.tokenizer!r})"
+
+
+def instruction_tokenizer(space: spaces.Space) -> str:
+    """The versioned tokenizer name of an instruction space; ``hashed-v1`` for a plain Box."""
+    return getattr(space, "tokenizer", HASHED)
+
+
+def instruction_space(config) -> InstructionIds:
+    """The ``instruction`` space of ``config`` (``instruction_len``, ``vocab_size``, ``tokenizer``)."""
+    tokenizer = get_tokenizer(config.tokenizer, config.vocab_size)
+    return InstructionIds(tokenizer.vocab_size, config.instruction_len, tokenizer.name)
+
+
 def observation_space(config) -> spaces.Dict:
     """Dict space of ``config`` (anything with ``context_frames``, ``height``, ``width``,
-    ``instruction_len`` and ``vocab_size``; see the env docstring for the meaning of each key)."""
+    ``instruction_len``, ``vocab_size`` and ``tokenizer``; see the env docstring for the meaning of
+    each key)."""
     return spaces.Dict({
         "frames": spaces.Box(0, 255, (1 + config.context_frames, config.height, config.width, 3), np.uint8),
-        "instruction": spaces.Box(0, config.vocab_size - 1, (config.instruction_len,), np.int64),
+        "instruction": instruction_space(config),
         "state": spaces.Box(-STATE_BOUND, STATE_BOUND, (STATE_DIM,), np.float32),
     })
 
