@@ -9,6 +9,7 @@ import torch
 from gymnasium import spaces
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 
+from sb3_worldvln.envs.spaces import instruction_tokenizer
 from sb3_worldvln.model.config import WorldVLNConfig, make_config
 from sb3_worldvln.model.text import TextEncoder
 from sb3_worldvln.model.tokenizer import VideoTokenizer
@@ -16,7 +17,8 @@ from sb3_worldvln.model.world_model import WorldModel, WorldModelCache
 
 _EXPECTED = (
     "a Dict observation space with 'frames' Box(0, 255, (T, H, W, 3), uint8) (first frame then recent "
-    "frames), 'instruction' Box(0, vocab_size - 1, (L,)) token ids and optionally 'state' Box((S,))"
+    "frames), 'instruction' Box(0, vocab_size - 1, (L,)) token ids (an InstructionIds space names their "
+    "tokenizer; a plain Box means 'hashed-v1') and optionally 'state' Box((S,))"
 )
 
 
@@ -53,6 +55,7 @@ def spaces_fields(observation_space: spaces.Space, action_space: spaces.Space | 
         width=frames.shape[2],
         instruction_len=instruction.shape[0],
         vocab_size=int(np.max(instruction.high)) + 1,
+        tokenizer=instruction_tokenizer(instruction),
         state_dim=0,
     )
     if "state" in observation_space.spaces:

@@ -53,6 +53,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--instructions", default="fixed", metavar="{fixed,open,mixed,FILE}",
                         help="phrasing of the demonstrations' instructions: mixed = Fixed or Open per episode, "
                              "or a file of user templates (default: %(default)s)")
+    parser.add_argument("--tokenizer", choices=("hashed", "glove"), default="hashed",
+                        help="instruction tokenizer of the demonstrations: hashed word ids, or the GloVe "
+                             "vocabulary, whose pretrained vectors the model then reads (default: %(default)s)")
     parser.add_argument("--height", type=int, default=64)
     parser.add_argument("--width", type=int, default=64)
     parser.add_argument("--minutes", type=float, default=10.0, help="training wall-clock budget (all phases)")
@@ -129,7 +132,8 @@ def run(args: argparse.Namespace) -> int:
     demo_seed = args.seed if args.demo_seed is None else args.demo_seed
     manifest = collect_demonstrations(args.suite, demos, args.episodes, seed=demo_seed, n_envs=args.n_envs,
                                       noise_prob=args.noise_prob, noise_scale=args.noise_scale,
-                                      instructions=args.instructions, height=args.height, width=args.width)
+                                      instructions=args.instructions, height=args.height, width=args.width,
+                                      tokenizer=args.tokenizer)
     print(f"[sft] demonstrations: {manifest['episodes']} episodes, {manifest['samples']} segments in {demos}")
     config = SFTConfig(
         preset=args.preset, model_overrides=overrides, minutes=args.minutes, batch_size=args.batch_size, lr=args.lr,

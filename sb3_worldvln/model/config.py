@@ -12,6 +12,9 @@ from dataclasses import asdict, dataclass, fields, replace
 ACTION_HEADS = ("categorical", "gaussian")
 QUANTIZER_CODEBOOKS = ("shared", "per_scale")
 DEAD_CODE_POOLS = ("finest", "all")
+TEXT_EMBEDDINGS = ("learned", "glove")
+PRETRAINED_TOKENIZERS = {"glove": "glove-v1"}
+"""Pretrained text embedding -> the instruction tokenizer whose ids index its rows."""
 
 
 @dataclass
@@ -27,7 +30,9 @@ class WorldVLNConfig:
         ``temporal_downsample``.
     :param action_dim: A, values per waypoint (4 for UAV tasks, 2 for highway).
     :param instruction_len: L, token ids per instruction.
-    :param vocab_size: hashed sub-word vocabulary size (id 0 is padding).
+    :param vocab_size: instruction id vocabulary size (id 0 is padding).
+    :param tokenizer: versioned name of the env's instruction tokenizer (``"hashed-v1"``,
+        ``"glove-v1"``: ``sb3_worldvln.envs.text``), from the observation space.
     :param state_dim: length of the ``state`` observation vector (0: no state input).
 
     Video tokenizer:
@@ -57,6 +62,16 @@ class WorldVLNConfig:
         and without it a stage-1 policy rotated about the same angle whatever the number said.
     :param first_digit_id, decimal_point_id: the instruction tokenizer's ids of digit 0 (digits 0-9 are
         consecutive from it) and of a decimal point; the defaults are ``sb3_worldvln.envs.text``'s.
+    :param text_embedding: where word vectors come from: ``"learned"`` (a table trained from
+        scratch), ``"glove"`` (the GloVe 6B 50-d vectors shipped with the package, through a trainable
+        projection; needs tokenizer ``glove-v1``), or ``"auto"`` (``"glove"`` for ``glove-v1``,
+        ``"learned"`` otherwise).
+    :param text_finetune_scale: with pretrained vectors, 0 keeps them frozen; s > 0 trains a
+        zero-initialised offset that is multiplied by s, so the vectors move at s times the
+        optimiser's rate whatever the optimiser.
+    :param num_reserved_ids: ids below this are padding, digits and punctuation (the tokenizer's
+        reserved ids); with pretrained vectors they also get a trained embedding of their own.
+    :param unknown_id: the tokenizer's id of a word outside its vocabulary.
 
     World model:
 
@@ -101,6 +116,7 @@ class WorldVLNConfig:
     action_dim: int = 4
     instruction_len: int = 48
     vocab_size: int = 4096
+    tokenizer: str = "hashed-v1"
     state_dim: int = 6
 
     spatial_downsample: int = 8
@@ -120,6 +136,10 @@ class WorldVLNConfig:
     number_embedding: bool = False
     first_digit_id: int = 2
     decimal_point_id: int = 12
+    text_embedding: str = "auto"
+    text_finetune_scale: float = 0.0
+    num_reserved_ids: int = 32
+    unknown_id: int = 1
 
     wm_width: int = 128
     wm_layers: int = 4
@@ -171,6 +191,7 @@ class WorldVLNConfig:
         if self.first_digit_id <= self.decimal_point_id < self.first_digit_id + 10:
             raise ValueError(f"decimal_point_id={self.decimal_point_id} is one of the digit ids "
                              f"{self.first_digit_id}..{self.first_digit_id + 9}")
+        self._check_text_embedding()
         _check_int("tokenizer_channels", self.tokenizer_channels, 1, 1024)
         _check_int("latent_dim", self.latent_dim, 1, 1024)
         _check_int("codebook_size", self.codebook_size, 2, 1 << 20)
@@ -240,6 +261,23 @@ class WorldVLNConfig:
         _check_int("value_hidden", self.value_hidden, 1, 16384)
         if not 0 <= self.dropout < 1:
             raise ValueError(f"dropout={self.dropout} is out of range; valid: [0, 1)")
+
+    def _check_text_embedding(self) -> None:
+        if self.text_embedding == "auto":
+            self.text_embedding = "glove" if self.tokenizer == PRETRAINED_TOKENIZERS["glove"] else "learned"
+        if self.text_embedding not in TEXT_EMBEDDINGS:
+            raise ValueError(f"text_embedding={self.text_embedding!r} is not one of {('auto', *TEXT_EMBEDDINGS)}")
+        wanted = PRETRAINED_TOKENIZERS.get(self.text_embedding)
+        if wanted is not None and self.tokenizer != wanted:
+            raise ValueError(
+                f"text_embedding={self.text_embedding!r} reads ids of tokenizer {wanted!r}, but the env's "
+                f"instructions come from {self.tokenizer!r}: make the env with tokenizer="
+                f"{wanted.split('-')[0]!r}, or use text_embedding='learned'"
+            )
+        if not self.text_finetune_scale >= 0:
+            raise ValueError(f"text_finetune_scale={self.text_finetune_scale!r} must be >= 0 (0 = frozen)")
+        _check_int("num_reserved_ids", self.num_reserved_ids, 1, self.vocab_size)
+        _check_int("unknown_id", self.unknown_id, 0, self.vocab_size - 1)
 
     @property
     def num_frames(self) -> int:
@@ -322,6 +360,8 @@ PRESETS: dict[str, dict] = {
 FIELDS_ADDED_LATER: dict[str, object] = {
     "dead_code_pool": "all", "number_embedding": False, "frame_stem_downsample": 0,
     "first_digit_id": WorldVLNConfig.first_digit_id, "decimal_point_id": WorldVLNConfig.decimal_point_id,
+    "tokenizer": "hashed-v1", "text_embedding": "learned", "text_finetune_scale": 0.0, "num_reserved_ids": 32,
+    "unknown_id": 1,
 }
 
 

@@ -1,10 +1,14 @@
-"""Instruction encoder: embeddings of hashed sub-word ids and a small transformer."""
+"""Instruction encoder: word embeddings (learned, or pretrained GloVe vectors) and a small transformer."""
 
 from __future__ import annotations
 
+import functools
+import hashlib
 import math
 import os
+from pathlib import Path
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -14,6 +18,60 @@ from sb3_worldvln.model.layers import Block, sincos_1d
 NUMBER_PERIODS = (10.0, 30.0, 90.0, 360.0)
 """Periods of the sine-cosine features of a number's value (:func:`number_features`)."""
 NUMBER_FEATURES = 2 + 2 * len(NUMBER_PERIODS)
+
+PRETRAINED_TABLES: dict[str, tuple[str, str]] = {
+    "glove": ("glove_6b_50d.npy", "778d3f7f67fc385d220032c607a4dfbd6ab05b3da8f394923a80b1c6ad8db7e9"),
+}
+"""Pretrained text embedding -> (file in ``sb3_worldvln/model/data``, its SHA-256). The GloVe table
+is ``(50050, 50) float16``, row i the vector of tokenizer ``glove-v1``'s id i (built by
+``tools/build_glove_table.py`` from GloVe 6B, public domain under the ODC PDDL)."""
+
+
+@functools.cache
+def _read_table(name: str) -> np.ndarray:
+    filename, digest = PRETRAINED_TABLES[name]
+    path = Path(__file__).parent / "data" / filename
+    data = path.read_bytes()
+    if hashlib.sha256(data).hexdigest() != digest:
+        raise RuntimeError(f"{path.name} is not the {name!r} table this version ships; reinstall sb3-worldvln")
+    table = np.load(path).astype(np.float32)
+    # Unit mean norm over the words, so the projection starts at the scale of a learned embedding.
+    return table / np.linalg.norm(table[table.any(1)], axis=1).mean()
+
+
+def pretrained_table(name: str) -> torch.Tensor:
+    """(V, D) float32 word vectors of pretrained embedding ``name`` (rows = tokenizer ids), read from
+    the package's own data (nothing is downloaded), scaled to unit mean norm."""
+    return torch.from_numpy(_read_table(name).copy())
+
+
+class PretrainedEmbedding(nn.Module):
+    """Frozen pretrained word vectors through a trainable projection, plus a trained embedding of
+    the reserved ids (digits, punctuation), whose pretrained vectors say little about magnitudes.
+
+    :param table: (V, D) pretrained vectors, row = token id.
+    :param width: output width.
+    :param num_reserved: ids below this get the trained embedding too.
+    :param finetune_scale: 0 keeps ``table`` fixed; s > 0 adds a trained offset times s, so the
+        vectors move at s times the optimiser's step (Adam's steps are scale-free: a smaller
+        learning rate for one group would be lost to SB3's schedule, which sets every group's rate).
+    """
+
+    def __init__(self, table: torch.Tensor, width: int, num_reserved: int, finetune_scale: float = 0.0) -> None:
+        super().__init__()
+        self.register_buffer("table", table, persistent=False)
+        self.finetune_scale = finetune_scale
+        self.offset = nn.Parameter(torch.zeros_like(table)) if finetune_scale > 0 else None
+        self.project = nn.Linear(table.shape[1], width)
+        self.reserved = nn.Embedding(num_reserved, width, padding_idx=0)
+
+    def forward(self, ids: torch.Tensor) -> torch.Tensor:
+        """:param ids: (B, L) int64. :return: (B, L, width)."""
+        vectors = self.table[ids]
+        if self.offset is not None:
+            vectors = vectors + self.finetune_scale * self.offset[ids]
+        is_reserved = ids < self.reserved.num_embeddings
+        return self.project(vectors) + self.reserved(ids * is_reserved) * is_reserved[..., None]
 
 
 def number_values(ids: torch.Tensor, first_digit_id: int, decimal_point_id: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -60,9 +118,11 @@ def number_features(values: torch.Tensor) -> torch.Tensor:
 class TextEncoder(nn.Module):
     """Encodes instruction ids (B, L) int64 (0 = padding) into (B, L, text_width) and a validity mask.
 
-    Padding positions are masked out of attention and their outputs are zero. Ids are hashed words
-    and single digits (see ``sb3_worldvln.envs.text``), so the embedding table has exactly
-    ``vocab_size`` rows and nothing depends on a fitted vocabulary. With ``config.number_embedding``
+    Padding positions are masked out of attention and their outputs are zero. Ids are words and
+    single digits (see ``sb3_worldvln.envs.text``); ``config.text_embedding`` says whether their
+    vectors are learned from scratch (any tokenizer) or GloVe's (:class:`PretrainedEmbedding`, for
+    tokenizer ``glove-v1``), whose neighbours make a synonym never seen in training read like its
+    word. The transformer above them keeps word order ("left of" vs "right of"). With ``config.number_embedding``
     every token of a number also gets an MLP embedding of the number's value, zero at initialisation:
     from digit embeddings alone the model has to learn place value, and did not in stage 1's budget.
     """
@@ -70,13 +130,24 @@ class TextEncoder(nn.Module):
     def __init__(self, config: WorldVLNConfig) -> None:
         super().__init__()
         self.config = config
-        self.embedding = nn.Embedding(config.vocab_size, config.text_width, padding_idx=0)
+        if config.text_embedding == "learned":
+            self.embedding = nn.Embedding(config.vocab_size, config.text_width, padding_idx=0)
+        else:
+            table = pretrained_table(config.text_embedding)
+            if table.shape[0] != config.vocab_size:
+                raise ValueError(f"the {config.text_embedding!r} table has {table.shape[0]} rows but "
+                                 f"vocab_size={config.vocab_size}; is the tokenizer the env's?")
+            self.embedding = PretrainedEmbedding(table, config.text_width, config.num_reserved_ids,
+                                                 config.text_finetune_scale)
         position = sincos_1d(config.instruction_len, config.text_width)
         self.register_buffer("position", position, persistent=False)
         self.blocks = nn.ModuleList(
             Block(config.text_width, config.text_heads, config.dropout) for _ in range(config.text_layers)
         )
         self.norm = nn.LayerNorm(config.text_width)
+        # Which ids training has shown the encoder (set in training-mode forwards): a learned
+        # embedding of an id it never saw is its random initialisation, so such words are unknown.
+        self.register_buffer("trained_ids", torch.zeros(config.vocab_size, dtype=torch.bool))
         self.number = None
         if config.number_embedding:
             self.number = nn.Sequential(nn.Linear(NUMBER_FEATURES, config.text_width), nn.GELU(),
@@ -99,6 +170,8 @@ class TextEncoder(nn.Module):
                 f"{ids.max().item()}; is vocab_size the env's?"
             )
         valid = ids != 0
+        if self.training:
+            self.trained_ids[ids] = True
         x = self.embedding(ids) + self.position[: ids.shape[1]]
         if self.number is not None:
             values, in_number = number_values(ids, self.config.first_digit_id, self.config.decimal_point_id)
@@ -109,6 +182,19 @@ class TextEncoder(nn.Module):
         for block in self.blocks:
             x, _ = block(x, mask)
         return self.norm(x) * valid[..., None], valid
+
+    def known_ids(self, ids: torch.Tensor) -> torch.Tensor:
+        """Bool mask like ``ids``: True where the encoder has a meaningful vector for the id. With
+        pretrained vectors that is every id but ``unknown_id``; with a learned table, the ids training
+        showed it."""
+        if self.config.text_embedding == "learned":
+            return self.trained_ids[ids]
+        return ids != self.config.unknown_id
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs) -> None:
+        # A model saved before ``trained_ids`` existed: nothing is known to be unseen.
+        state_dict.setdefault(prefix + "trained_ids", torch.ones_like(self.trained_ids))
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     def load_pretrained(self, path: str | os.PathLike) -> None:
         """Load weights saved from a ``TextEncoder`` of the same sizes (``torch.save(enc.state_dict())``)
