@@ -74,6 +74,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--goal-weight", type=float, default=SFTConfig.goal_weight,
                         help="weight of the auxiliary loss that predicts the episode's goal from the current "
                              "pose (privileged, stage 1 only; 0: off)")
+    parser.add_argument("--language-weight", type=float, default=SFTConfig.language_weight,
+                        help="weight of the auxiliary loss that reads each instruction step's class and slots "
+                             "off the text encoder (privileged, stage 1 only; 0: off)")
     parser.add_argument("--decoder-latents", default=SFTConfig.decoder_latents, choices=("gt", "predicted", "both"),
                         help="what the action decoder trains on: ground-truth or the world model's predicted latents")
     parser.add_argument("--no-predicted-grad", action="store_true",
@@ -139,6 +142,7 @@ def run(args: argparse.Namespace) -> int:
         preset=args.preset, model_overrides=overrides, minutes=args.minutes, batch_size=args.batch_size, lr=args.lr,
         lr_schedule=args.lr_schedule, lr_final_ratio=args.lr_final_ratio,
         wm_weight=args.wm_weight, act_weight=args.act_weight, goal_weight=args.goal_weight,
+        language_weight=args.language_weight,
         decoder_latents=args.decoder_latents, predicted_grad=not args.no_predicted_grad, teacher=not args.no_teacher,
         tokenizer_keep_best=not args.tokenizer_last, tokenizer_from=args.tokenizer_from,
         eval_every_minutes=args.eval_every, eval_episodes=args.eval_episodes, final_eval_episodes=args.final_eval,

@@ -52,6 +52,7 @@ from sb3_worldvln.model.config import WorldVLNConfig
 from sb3_worldvln.model.tokenizer import tokenizer_differences
 from sb3_worldvln.model.world_model import token_loss
 from sb3_worldvln.sft.data import GOAL_VALUES, DemoData, TokenCache, demo_goals
+from sb3_worldvln.sft.language import LanguageHead, demo_language_labels
 
 PHASES = ("tokenizer", "cache", "teacher", "align", "main")
 DECODER_LATENTS = ("gt", "predicted", "both")
@@ -106,6 +107,10 @@ class SFTConfig:
         instruction depends on where the object stands, so this asks the model for the object's place
         directly, where the actions only hint at it a degree per waypoint. The head is not saved in
         the policy.
+    :param language_weight: weight of an auxiliary main-phase loss (0: off) that reads each
+        instruction step's class and slots off the text encoder's output
+        (:mod:`~sb3_worldvln.sft.language`): it asks the encoder for what the words mean, where the
+        action loss accepts any template cue. Stage 1 only; the head is not saved in the policy.
     :param decoder_latents: ``"gt"``, ``"predicted"`` or ``"both"`` (see module docstring).
     :param predicted_grad: L_act on predicted latents back-propagates into the world model.
     :param eval_every_minutes: validation SR every this many minutes of main-phase training (0: never).
@@ -148,6 +153,7 @@ class SFTConfig:
     wm_weight: float = 1.0
     act_weight: float = 1.0
     goal_weight: float = 0.0
+    language_weight: float = 0.0
     decoder_latents: str = "predicted"
     predicted_grad: bool = True
     eval_every_minutes: float = 0.0
@@ -184,7 +190,8 @@ class SFTConfig:
         for name in ("lr", "tokenizer_lr", "grad_clip", "checkpoint_minutes"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name}={getattr(self, name)} must be > 0")
-        for name in ("weight_decay", "wm_weight", "act_weight", "goal_weight", "eval_every_minutes"):
+        for name in ("weight_decay", "wm_weight", "act_weight", "goal_weight", "language_weight",
+                     "eval_every_minutes"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"{name}={getattr(self, name)} must be >= 0")
         marks = self.snapshot_minutes = tuple(float(m) for m in self.snapshot_minutes)
@@ -283,6 +290,11 @@ class Trainer:
             width = self.mconfig.wm_width
             self.goal_head = nn.Sequential(nn.Linear(width, 2 * width), nn.GELU(), nn.Linear(2 * width, GOAL_VALUES))
             self.goals = torch.from_numpy(demo_goals(data))
+        self.language_head, self.language_labels = None, None
+        if config.language_weight:
+            self.language_head = LanguageHead(self.mconfig.text_width)
+            spec = data.manifest["spec"]
+            self.language_labels = demo_language_labels(spec["suite"], spec["split"], data.episode_ids)
         self.rng = np.random.default_rng(config.seed)
         self.state = {"phase": PHASES[0], "step": 0, "elapsed": 0.0, "total_steps": 0, "samples": 0,
                       "train_seconds": 0.0, "history": [], "phase_stats": {}}
@@ -303,8 +315,8 @@ class Trainer:
                 "teacher": lambda: self.teacher.parameters(),
                 "align": lambda: [p for n in ("embed_conv", "upsample", "project")
                                   for p in getattr(self.decoder, n).parameters()],
-                "main": lambda: [p for m in (self.text_encoder, self.world_model, self.decoder, self.goal_head)
-                                 if m is not None for p in m.parameters()],
+                "main": lambda: [p for m in (self.text_encoder, self.world_model, self.decoder, self.goal_head,
+                                             self.language_head) if m is not None for p in m.parameters()],
             }[phase]()
             lr = self.config.tokenizer_lr if phase == "tokenizer" else self.config.lr
             self.optimizers[phase] = torch.optim.AdamW(params, lr=lr, weight_decay=self.config.weight_decay)
@@ -317,6 +329,7 @@ class Trainer:
             "policy": self.policy.state_dict(),
             "teacher": self.teacher.state_dict(),
             "goal_head": None if self.goal_head is None else self.goal_head.state_dict(),
+            "language_head": None if self.language_head is None else self.language_head.state_dict(),
             "optimizers": {k: o.state_dict() for k, o in self.optimizers.items()},
             "best_tokenizer": self.best_tokenizer,
             "weight_average": self.weight_average.state_dict(),
@@ -339,6 +352,8 @@ class Trainer:
         self.teacher.load_state_dict(payload["teacher"])
         if self.goal_head is not None:
             self.goal_head.load_state_dict(payload["goal_head"])
+        if self.language_head is not None:
+            self.language_head.load_state_dict(payload["language_head"])
         self.best_tokenizer = payload.get("best_tokenizer")  # absent from checkpoints of older versions
         if payload.get("weight_average"):
             self.weight_average.load_state_dict(payload["weight_average"])
@@ -606,6 +621,10 @@ class Trainer:
             world_state = pred.world_state if "act_pred" in out else forced.world_state
             out["goal"] = F.smooth_l1_loss(self.goal_head(world_state), self.goals[torch.as_tensor(index)])
             out["loss"] = out["loss"] + cfg.goal_weight * out["goal"]
+        if self.language_head is not None:
+            episodes = torch.as_tensor(self.data.sample_episode[index])
+            out["language"] = self.language_head.loss(text, mask, *(t[episodes] for t in self.language_labels))
+            out["loss"] = out["loss"] + cfg.language_weight * out["language"]
         return out
 
     # ---------------------------------------------------------------------------------- output
