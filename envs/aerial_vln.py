@@ -53,8 +53,10 @@ class AerialVLNEnv(gym.Env):
 
     ## Starting state
     ``reset(seed=s, options={"episode_id": i, "split": "train" | "val" | "test", "instructions":
-    "fixed" | "open" | PATH})`` reproduces scene, start pose and instruction exactly. Without an
-    ``episode_id`` a train episode id is drawn from the env's RNG (seeded by ``seed``).
+    "fixed" | "open" | "heldout" | "mixed" | PATH})`` reproduces scene, start pose and instruction
+    exactly (``"open"``: the train phrasings; ``"heldout"``: the held-out ones, for evaluation; see
+    :mod:`~sb3_worldvln.envs.instructions`). Without an ``episode_id`` a train episode id is drawn from
+    the env's RNG (seeded by ``seed``).
 
     ## Episode end
     Terminated when a segment's every waypoint moves less than 3 cm and 1 degree (the benchmarks'
@@ -106,6 +108,11 @@ class AerialVLNEnv(gym.Env):
 
     def _obs(self) -> dict[str, np.ndarray]:
         return {k: v[0] for k, v in self.core.observations([0]).items()}
+
+    @property
+    def instructions(self) -> str:
+        """The default instruction source of resets that name none."""
+        return self.core.default_instructions
 
     @property
     def episode(self):

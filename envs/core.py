@@ -47,7 +47,9 @@ class SimulatorCore:
     :param config: the env configuration shared by all slots.
     :param num_slots: N, how many episodes run side by side.
     :param split: default split for resets that do not name one.
-    :param instructions: default instruction source: ``"fixed"``, ``"open"`` or a user file path.
+    :param instructions: default instruction source: a style of
+        :data:`~sb3_worldvln.envs.instructions.STYLES` (``"fixed"``, ``"open"`` = the train phrasings,
+        ``"heldout"``, ``"mixed"``) or a user file path.
     """
 
     def __init__(self, config: EnvConfig, num_slots: int, split: str = "train",

@@ -121,10 +121,12 @@ class AerialVLNVecEnv(VecEnv):
             return self._render_mode
         if name == "episode":
             return self.core.slots[i].episode if self.core.slots[i] is not None else None
+        if name == "instructions":
+            return self.core.default_instructions
         if name in ("config", "supports_exact_reset", "observation_space", "action_space"):
             return getattr(self, name)
         raise AttributeError(f"sub-env attribute {name!r} is not available; valid: render_mode, episode, "
-                             f"config, supports_exact_reset, observation_space, action_space")
+                             f"instructions, config, supports_exact_reset, observation_space, action_space")
 
     def _rng(self, i: int, seed: int | None) -> np.random.Generator:
         """The sub-env's RNG, seeded like ``gymnasium.Env.reset(seed=...)`` seeds ``np_random``."""

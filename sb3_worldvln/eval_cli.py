@@ -1,6 +1,6 @@
 """``sb3-worldvln eval``: a trained model or a baseline on a fixed split, over seeds, as paper tables.
 
-    sb3-worldvln eval --model runs/model.zip --suite uavflow --split test --instructions fixed \\
+    sb3-worldvln eval --model runs/model.zip --suite uavflow --split test --instructions fixed,open,heldout \\
         --episodes 100 --seeds 0 1 2 --json results.json --markdown results.md
 
 ``--model`` is an SB3 zip saved by GRPO or PPO (stage-1 SFT checkpoints are PPO zips), or one of the
@@ -9,9 +9,18 @@ context frames, K, instruction length, vocabulary), so a model trained at 32x32 
 
 Seeds: each seed sets Python's, NumPy's and torch's RNGs (and the random baseline's). Episodes are exact
 resets of fixed ids, so a deterministic policy scores the same under every seed; ``--stochastic``
-samples the model's actions, and then the seeds measure the policy's spread. The JSON's top level is the
-mean over seeds (``sr``, ``sr_1m``, ``ne``, ``ndtw`` and ``classes``: class -> ``n``, ``sr``, ``sr_1m``,
-``ne``, ``ndtw``), ``std`` the standard deviation over seeds, ``per_seed`` the summaries of each seed.
+samples the model's actions, and then the seeds measure the policy's spread.
+
+Instructions: one run evaluates every style of ``--instructions`` (default ``fixed,open,heldout``:
+the Fixed templates, the train half of the Open phrasings and the held-out half no training run sees,
+:mod:`sb3_worldvln.envs.instructions`), and user template files beside them (``fixed,my.yaml``), on
+the same episodes. The gap between the ``open`` and ``heldout`` rows is what the policy's language
+understanding does not carry over to new wording.
+
+JSON: ``rows`` maps each style (a file by its path) to its row: the mean over seeds (``sr``, ``sr_1m``,
+``ne``, ``ndtw`` and ``classes``: class -> ``n``, ``sr``, ``sr_1m``, ``ne``, ``ndtw``), ``std`` the
+standard deviation over seeds, ``per_seed`` the summaries of each seed. The top level also holds the
+first style's row, so a reader of the one-style reports from before (``report["sr"]``) still works.
 """
 
 from __future__ import annotations
@@ -27,6 +36,7 @@ import numpy as np
 from sb3_worldvln import evaluation as ev
 from sb3_worldvln.checkpoints import load_model
 from sb3_worldvln.distributions import DETERMINISTIC_MODES
+from sb3_worldvln.envs.instructions import STYLES, InstructionGrammar
 from sb3_worldvln.io import atomic_write_text
 
 SUITES = ("uavflow", "indoor")
@@ -35,6 +45,7 @@ METRICS = ("sr", "sr_1m", "position_ok", "yaw_ok", "ne", "ndtw", "sdtw")
 CLASS_METRICS = ("sr", "sr_1m", "position_ok", "yaw_ok", "ne", "ndtw")
 # Env config fields a user may set for a baseline; for a model they come from its spaces.
 ENV_FLAGS = ("height", "width", "context_frames", "segment_len", "max_segments")
+DEFAULT_STYLES = ("fixed", "open", "heldout")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -43,8 +54,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              f"{', '.join(ev.BASELINES)}")
     parser.add_argument("--suite", default="uavflow", help=f"task suite: {' or '.join(SUITES)} (default: uavflow)")
     parser.add_argument("--split", default="test", help=f"episode split: {' or '.join(SPLITS)} (default: test)")
-    parser.add_argument("--instructions", default="fixed",
-                        help="instruction style: fixed, open, or a YAML/JSON template file (default: fixed)")
+    parser.add_argument("--instructions", nargs="+", default=list(DEFAULT_STYLES), metavar="STYLE",
+                        help="instruction styles, comma- or space-separated, each a row: fixed, open (the train "
+                             "phrasings), heldout (phrasings no training run sees), mixed, or a YAML/JSON template "
+                             f"file (default: {','.join(DEFAULT_STYLES)})")
     parser.add_argument("--episodes", type=int, default=None,
                         help="first N episodes of the split in class-balanced order (default: all)")
     parser.add_argument("--seeds", type=int, nargs="+", default=[0], help="seeds (default: 0)")
@@ -75,14 +88,16 @@ def run(args: argparse.Namespace) -> int:
         print(f"sb3-worldvln eval: error: {err}")
         return 2
     name = args.model if model is None else os.path.splitext(os.path.basename(args.model))[0]
-    results = []
-    for seed in args.seeds:
-        policy = _policy(args, model, seed)
-        result = ev.evaluate(policy, args.suite, args.split, args.instructions, episodes=args.episodes,
-                             n_envs=args.n_envs, progress=not args.no_progress, name=f"{name} s{seed}",
-                             **env_config)
-        results.append(result.summary())
-    report = combine(results, name, args.seeds)
+    rows = {}
+    for style in args.instructions:
+        results = []
+        for seed in args.seeds:
+            policy = _policy(args, model, seed)
+            result = ev.evaluate(policy, args.suite, args.split, style, episodes=args.episodes, n_envs=args.n_envs,
+                                 progress=not args.no_progress, name=f"{name} s{seed}", **env_config)
+            results.append(result.summary())
+        rows[style] = combine(results, name, args.seeds)
+    report = {**rows[args.instructions[0]], "rows": rows}
     mode = None if model is None else getattr(model.policy, "deterministic_mode", None)
     report.update(model=args.model, stochastic=bool(args.stochastic), env_config=env_config, deterministic_mode=mode)
     text = format_report(report)
@@ -99,14 +114,33 @@ def _check_args(args: argparse.Namespace) -> None:
         raise ValueError(f"--suite {args.suite!r} is not valid; choose one of {SUITES}")
     if args.split not in SPLITS:
         raise ValueError(f"--split {args.split!r} is not valid; choose one of {SPLITS}")
-    if args.instructions not in ("fixed", "open") and not os.path.isfile(args.instructions):
-        raise ValueError(f"--instructions {args.instructions!r} is neither fixed, open nor an existing file")
+    args.instructions = parse_styles(args.instructions)
     if args.episodes is not None and args.episodes < 1:
         raise ValueError(f"--episodes {args.episodes} must be >= 1")
     if args.n_envs < 1:
         raise ValueError(f"--n-envs {args.n_envs} must be >= 1")
     if len(set(args.seeds)) != len(args.seeds):
         raise ValueError(f"--seeds {args.seeds} repeats a seed")
+
+
+def parse_styles(values: Sequence[str]) -> list[str]:
+    """``--instructions`` values -> the styles in order: each value is a template file (kept whole) or
+    comma-separated style names and files.
+
+    :raises ValueError: (one line) an empty or repeated entry, an unknown style, a missing or malformed file.
+    """
+    styles = []
+    for value in values:
+        styles += [value] if os.path.isfile(value) else [part.strip() for part in value.split(",")]
+    for style in styles:
+        if not style:
+            raise ValueError(f"--instructions {','.join(values)!r} has an empty entry; valid: {', '.join(STYLES)} "
+                             "or a YAML/JSON template file")
+        if style not in STYLES:
+            InstructionGrammar(style)  # names the file and what is wrong with it
+    if len(set(styles)) != len(styles):
+        raise ValueError(f"--instructions {styles} repeats a style")
+    return styles
 
 
 # ------------------------------------------------------------------------------------------ models
@@ -185,19 +219,26 @@ def combine(summaries: Sequence[dict], name: str, seeds: Sequence[int]) -> dict[
 
 
 def format_report(report: dict[str, Any]) -> str:
-    """The paper-style tables (one row per seed, then the mean) and the overall metrics with spread."""
-    rows = [*report["per_seed"], report] if len(report["per_seed"]) > 1 else [report]
-    title = f"{report['policy']} on {report['suite']}/{report['split']}, {report['instructions']} instructions"
-    lines = [f"## {title}, {report['episodes']} episodes, seeds {report['seeds']}", "", "SR % per class:", "",
-             ev.format_table(rows, "sr"), ""]
+    """The paper-style tables (per instruction style, one row per seed, then the mean) and the overall
+    metrics with spread. ``report`` is :func:`run`'s (``rows``: style -> :func:`combine` output) or one
+    :func:`combine` output."""
+    styles = report.get("rows") or {report["instructions"]: report}
+    rows = [r for style in styles.values()
+            for r in ([*style["per_seed"], style] if len(style["per_seed"]) > 1 else [style])]
+    title = f"{report['policy']} on {report['suite']}/{report['split']}, {', '.join(styles)} instructions"
+    lines = [f"## {title}, {report['episodes']} episodes, seeds {report['seeds']}", ""]
+    if {"open", "heldout"} & set(styles):
+        lines += ["open: the train phrasings; heldout: phrasings no training run sees.", ""]
+    lines += ["SR % per class:", "", ev.format_table(rows, "sr"), ""]
     if report["suite"] == "indoor":
         lines += ["NDTW per difficulty:", "", ev.format_table(rows, "ndtw"), ""]
     # Success needs both halves of the rule: these say whether a miss ends in the wrong place or facing wrong.
     lines += ["Within the position rule % (final position error):", "", ev.format_table(rows, "position_ok"), "",
               "Within the yaw rule % (final heading error):", "", ev.format_table(rows, "yaw_ok"), ""]
     lines += [ev.format_overview(rows), ""]
-    std = report["std"]
-    lines.append(f"mean +- std over {len(report['seeds'])} seed(s): SR {report['sr']:.1f} +- {std['sr']:.1f} %, "
-                 f"SR@1m {report['sr_1m']:.1f} +- {std['sr_1m']:.1f} %, NE {report['ne']:.2f} +- {std['ne']:.2f} m, "
-                 f"nDTW {report['ndtw']:.3f} +- {std['ndtw']:.3f}")
+    for style, row in styles.items():
+        std = row["std"]
+        lines.append(f"{style}: mean +- std over {len(row['seeds'])} seed(s): SR {row['sr']:.1f} +- {std['sr']:.1f} "
+                     f"%, SR@1m {row['sr_1m']:.1f} +- {std['sr_1m']:.1f} %, NE {row['ne']:.2f} +- {std['ne']:.2f} m, "
+                     f"nDTW {row['ndtw']:.3f} +- {std['ndtw']:.3f}")
     return "\n".join(lines)

@@ -122,7 +122,9 @@ def evaluate(policy: Policy, suite: str, split: str = "test", instructions: str 
 
     :param suite: ``"uavflow"`` or ``"indoor"`` (or their env ids).
     :param split: ``"val"`` or ``"test"`` (fixed sets), or ``"train"`` with explicit ids.
-    :param instructions: ``"fixed"``, ``"open"`` or a user instruction file.
+    :param instructions: a style of :data:`~sb3_worldvln.envs.instructions.STYLES` (``"fixed"``,
+        ``"open"`` = the train phrasings, ``"heldout"`` = the held-out ones, ``"mixed"``) or a user
+        instruction file.
     :param episodes: how many (the first N of the split, in a class-balanced order), an explicit list of
         ids, or None for the whole split.
     :param n_envs: episodes simulated side by side.

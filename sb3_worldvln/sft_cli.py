@@ -51,8 +51,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--noise-scale", type=float, default=DemoSpec.noise_scale,
                         help="standard deviation of the perturbation, normalised action units (default: %(default)s)")
     parser.add_argument("--instructions", default="fixed", metavar="{fixed,open,mixed,FILE}",
-                        help="phrasing of the demonstrations' instructions: mixed = Fixed or Open per episode, "
-                             "or a file of user templates (default: %(default)s)")
+                        help="phrasing of the demonstrations' instructions: open = the train phrasings, mixed = "
+                             "Fixed or Open per episode, or a file of user templates; the held-out phrasings are "
+                             "for evaluation only (default: %(default)s)")
     parser.add_argument("--height", type=int, default=64)
     parser.add_argument("--width", type=int, default=64)
     parser.add_argument("--minutes", type=float, default=10.0, help="training wall-clock budget (all phases)")
@@ -113,6 +114,10 @@ def run(args: argparse.Namespace) -> int:
     from sb3_worldvln.sft import SFTConfig, Trainer, collect_demonstrations
     from sb3_worldvln.sft.data import DemoData
 
+    try:  # a held-out style or a bad template file must fail before the demonstrations too
+        _check_instructions(args.instructions)
+    except ValueError as error:
+        raise SystemExit(f"sb3-worldvln sft: error: {error}") from None
     overrides = dict(args.model)
     try:  # the demonstrations take minutes: a bad override must fail before them, not after
         model_config = make_config(args.preset, **{"height": args.height, "width": args.width, **overrides})
@@ -157,3 +162,13 @@ def run(args: argparse.Namespace) -> int:
               f"(NE {last['ne']:.2f} m)")
     print(f"[sft] model: {os.path.join(args.out, 'model.zip')}")
     return 0
+
+
+def _check_instructions(source: str) -> None:
+    """``--instructions`` must be a training style or a valid template file (ValueError, one line)."""
+    from sb3_worldvln.envs.instructions import InstructionGrammar, check_training_source
+    from sb3_worldvln.sft.demos import INSTRUCTION_STYLES
+
+    check_training_source(source, "--instructions")
+    if source not in INSTRUCTION_STYLES:
+        InstructionGrammar(source)

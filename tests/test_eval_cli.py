@@ -125,3 +125,52 @@ def test_errors_name_the_bad_argument(tmp_path, saved_models, capsys):
         with zipfile.ZipFile(tmp_path / "empty.zip", "w") as archive:
             archive.writestr("data", "{}")
         load_model(str(tmp_path / "empty.zip"))
+
+
+def test_one_run_reports_fixed_open_heldout_and_a_user_file(tmp_path):
+    mine = tmp_path / "mine.yaml"
+    mine.write_text("forward:\n  - 'Scoot ahead {distance}'\n")
+    md = tmp_path / "rows.md"
+    rc, report = _eval(tmp_path, "--model", "oracle", "--suite", "indoor", "--split", "val", "--episodes", "3",
+                       "--height", "24", "--width", "24", "--instructions", f"fixed,open,heldout,{mine}",
+                       "--markdown", str(md))
+    assert rc == 0 and list(report["rows"]) == ["fixed", "open", "heldout", str(mine)]
+    for style, row in report["rows"].items():
+        assert set(row) >= KEYS and row["instructions"] == style and row["episodes"] == 3 and row["sr"] == 100.0
+    # The top level is the first style's row, as the one-style reports were.
+    assert report["instructions"] == "fixed" and report["sr"] == report["rows"]["fixed"]["sr"]
+    text = md.read_text()
+    for cell in ("| oracle | fixed |", "| oracle | open |", "| oracle | heldout |", "| oracle | file |"):
+        assert cell in text
+    assert "heldout: phrasings no training run sees" in text
+    rc, default = _eval(tmp_path, "--model", "hover", "--split", "val", "--episodes", "2", "--height", "24",
+                        "--width", "24")
+    assert rc == 0 and list(default["rows"]) == ["fixed", "open", "heldout"]
+
+
+@pytest.mark.parametrize(
+    ("content", "match"),
+    [(b"turn: [Face {object}\nmove: {{{\n", r"garbage\.yaml: not valid YAML: line \d+, column \d+: "),
+     (b"\x89PNG\r\n\x1a\n\x00\x00\xff\xfe", r"garbage\.yaml: not UTF-8 text"),
+     (b"- just\n- a list\n", r"garbage\.yaml: expected a mapping of class id -> list of templates, got list"),
+     (b"move:\n  - 'Fly to {object}'\n", r"garbage\.yaml: class 'move', template 'Fly to \{object\}': missing slot")],
+)
+def test_a_malformed_instruction_file_is_one_line_and_exit_2(tmp_path, capsys, content, match):
+    import re
+
+    path = tmp_path / "garbage.yaml"
+    path.write_bytes(content)
+    assert main(["eval", "--model", "hover", "--instructions", str(path), "--episodes", "1", "--no-progress"]) == 2
+    captured = capsys.readouterr()
+    lines = captured.out.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("sb3-worldvln eval: error: "), captured.out
+    assert re.search(match, lines[0]) and "Traceback" not in captured.err
+
+
+def test_instruction_style_errors(capsys):
+    assert main(["eval", "--model", "hover", "--instructions", "fixed,poetry"]) == 2
+    assert "instruction source 'poetry' is neither a built-in style" in capsys.readouterr().out
+    assert main(["eval", "--model", "hover", "--instructions", "fixed,fixed"]) == 2
+    assert "repeats a style" in capsys.readouterr().out
+    assert main(["eval", "--model", "hover", "--instructions", "fixed,"]) == 2
+    assert "has an empty entry" in capsys.readouterr().out

@@ -19,6 +19,7 @@ from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedul
 from stable_baselines3.common.utils import FloatSchedule, obs_as_tensor
 from stable_baselines3.common.vec_env import VecEnv
 
+from sb3_worldvln.envs.instructions import check_training_source
 from sb3_worldvln.grpo.advantages import ADVANTAGE_MODES
 from sb3_worldvln.grpo.buffer import GroupRolloutBuffer, GroupRolloutSamples, TensorObs
 from sb3_worldvln.grpo.loss import grpo_loss
@@ -108,7 +109,8 @@ class GRPO(OnPolicyAlgorithm):
     :param n_episodes: episode ids are drawn uniformly from ``[0, n_episodes)`` of ``split``; None means
         any id in ``[0, 2**31 - 1)`` (the procedural train splits accept every id).
     :param reset_options: extra options merged into every group reset (e.g. ``{"instructions":
-        "open"}``).
+        "open"}``). The held-out phrasings (``"heldout"``) are refused here and as the env's default
+        style: they exist to measure wording training never saw (:mod:`sb3_worldvln.envs.instructions`).
     :param exact_reset: force (True / False) or detect (None) whether the env supports exact resets.
     :param freeze_blocks: freeze the first N world-model blocks through the policy's
         ``freeze_world_model_blocks(n)``; policies without it ignore it with a warning.
@@ -225,6 +227,7 @@ class GRPO(OnPolicyAlgorithm):
         self.split = split
         self.n_episodes = n_episodes
         self.reset_options = dict(reset_options or {})
+        check_training_source(self.reset_options.get("instructions"), "GRPO reset_options['instructions']")
         self.exact_reset = exact_reset
         self.freeze_blocks = freeze_blocks
 
@@ -270,6 +273,7 @@ class GRPO(OnPolicyAlgorithm):
             getattr(self.policy, "evaluate_segment", None)
         )
         self._exact = self._detect_exact_reset() if self.env is not None else False
+        self._check_env_instructions()
 
     def _freeze_blocks(self) -> None:
         if self.freeze_blocks == 0:
@@ -303,9 +307,19 @@ class GRPO(OnPolicyAlgorithm):
             )
         return bool(supported)
 
+    def _check_env_instructions(self) -> None:
+        """Refuse an env whose resets default to held-out phrasings (auto-resets use the default)."""
+        try:
+            defaults = set(self.env.get_attr("instructions")) if self.env is not None else set()
+        except (AttributeError, NotImplementedError):
+            return  # an env without instruction styles
+        for source in defaults:
+            check_training_source(source, "GRPO's env instructions")
+
     def set_env(self, env: GymEnv, force_reset: bool = True) -> None:
         super().set_env(env, force_reset=force_reset)
         self._exact = self._detect_exact_reset()
+        self._check_env_instructions()
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         return ["policy", "policy.optimizer", "ref_policy"], []

@@ -15,8 +15,9 @@ frames from it exactly as the env's frame history holds them. Arrays of a shard 
   (N, K, A) float32 (what was executed: the label, or a perturbed one with DAgger-style noise).
 
 The manifest (``manifest.json``, written atomically after every shard) records the suite, split, seed,
-episode ids, env config and noise, and the finished shards with their counts; rerunning with the same
-arguments skips finished shards, other arguments raise.
+episode ids, env config and noise, the grammar's ``phrasing_version``, and the finished shards with
+their counts; rerunning with the same arguments skips finished shards, other arguments raise (and so
+does an Open or mixed folder collected before the train/held-out phrasing split).
 """
 
 from __future__ import annotations
@@ -31,6 +32,7 @@ from tqdm.auto import tqdm
 
 from sb3_worldvln.envs.config import SPLITS, EnvConfig
 from sb3_worldvln.envs.core import SimulatorCore
+from sb3_worldvln.envs.instructions import PHRASING_VERSION, check_training_source
 from sb3_worldvln.evaluation import SUITE_ALIASES
 from sb3_worldvln.io import atomic_write_bytes, atomic_write_text
 
@@ -48,10 +50,12 @@ class DemoSpec:
     :param first_episode: id of the first episode (ids are consecutive).
     :param shard_episodes: episodes per shard.
     :param seed: seed of the noise (per shard: ``seed`` and the shard index).
-    :param instructions: ``"fixed"``, ``"open"``, ``"mixed"`` or a user file. ``"mixed"`` gives each
-        episode the Fixed or an Open phrasing with equal odds (drawn from ``seed`` and the episode id):
-        a policy trained on Fixed phrasings alone reached a third of its Fixed SR on Open ones; mixed
-        phrasings narrow that gap but learn slower in the same budget (README, stage 1).
+    :param instructions: ``"fixed"``, ``"open"`` (the train phrasings), ``"mixed"`` or a user file.
+        ``"mixed"`` gives each episode the Fixed or an Open-train phrasing with equal odds (drawn from
+        ``seed`` and the episode id): a policy trained on Fixed phrasings alone reached a third of its
+        Fixed SR on Open ones; mixed phrasings narrow that gap but learn slower in the same budget
+        (README, stage 1). The held-out phrasings (``"heldout"``) are refused: stage 1 never sees them
+        (:mod:`sb3_worldvln.envs.instructions`).
     :param noise_prob: probability that a segment executes a perturbed action (DAgger-style states off
         the expert path). Training keeps such a segment as history only (see
         :class:`~sb3_worldvln.sft.data.DemoData`); the oracle's labelled segments after it show the way back.
@@ -80,6 +84,7 @@ class DemoSpec:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
                 raise ValueError(f"{name}={value!r} must be an integer >= {low}")
+        check_training_source(self.instructions, "instructions")
         if self.instructions not in INSTRUCTION_STYLES and not os.path.isfile(self.instructions):
             raise ValueError(f"instructions={self.instructions!r} is neither one of {INSTRUCTION_STYLES} nor a "
                              "file of user templates")
@@ -172,10 +177,15 @@ def _open_manifest(out_dir, spec: DemoSpec) -> dict:
         if not _same_collection(manifest, spec):
             raise ValueError(f"{path} was written for a different collection: {manifest['spec']}; asked for "
                              f"{asdict(spec)} (use another folder or the same arguments)")
+        if spec.instructions in ("open", "mixed") and manifest.get("phrasing_version", 1) != PHRASING_VERSION:
+            raise ValueError(f"{path} holds Open phrasings from before the train/held-out split (phrasing "
+                             f"version {manifest.get('phrasing_version', 1)}, now {PHRASING_VERSION}), so some are "
+                             "held-out wording; collect them again into another folder")
         # A shard whose file vanished is collected again.
         manifest["shards"] = [s for s in manifest["shards"] if os.path.exists(os.path.join(out_dir, s["file"]))]
         return manifest
-    manifest = {"format": 1, "spec": asdict(spec), "env_config": asdict(spec.make_env_config()), "shards": []}
+    manifest = {"format": 1, "spec": asdict(spec), "env_config": asdict(spec.make_env_config()),
+                "phrasing_version": PHRASING_VERSION, "shards": []}
     _update_counts(manifest)
     return manifest
 

@@ -8,9 +8,9 @@ import pytest
 from sb3_worldvln.envs import instructions as ins
 from sb3_worldvln.envs.instructions import (
     CLASS_SLOTS,
-    DIRECTION_PHRASES,
     DIRECTIONS,
     INDOOR_STEP_SLOTS,
+    PHRASINGS,
     UAVFLOW_CLASS_SLOTS,
     InstructionGrammar,
 )
@@ -73,33 +73,57 @@ def test_fixed_renders_every_class_deterministically(class_id):
     assert a[0].isupper() and a.endswith(".") and "{" not in a
 
 
-def _expected_words(class_id, slots, text):
-    """Every slot's information must be in the text (numbers as digits, direction as one phrasing)."""
+def _expected_words(style, class_id, slots, text):
+    """Every slot's information must be in the text (numbers as digits with one of the style's units,
+    direction and side as the style writes them)."""
     low = text.lower()
+    phrasing = PHRASINGS[style]
+    units = [s for unit, _ in phrasing.distance_units + phrasing.angle_units for s in ins.UNITS[unit]]
     for name, value in slots.items():
         if name == "object":
             assert value in low
         elif name == "side":
-            assert re.search(rf"\b{value}\b", low)
+            assert re.search(rf"\b{phrasing.sides[value]}\b", low), (value, text)
         elif name == "direction":
-            assert any(re.search(rf"\b{p}\b", low) for p in DIRECTION_PHRASES[value]), (value, text)
+            assert any(re.search(rf"\b{p}\b", low) for p in phrasing.directions[value]), (value, text)
         else:
-            assert re.search(rf"\b{ins.format_number(value)} (m|meters?|metres?|deg|degrees?)\b", low), text
+            assert re.search(rf"\b{ins.format_number(value)} ({'|'.join(units)})\b", low), text
 
 
+@pytest.mark.parametrize("style", ["open", "heldout"])
 @pytest.mark.parametrize("class_id", list(CLASS_SLOTS))
-def test_open_varies_and_keeps_all_slot_information(class_id):
-    g = InstructionGrammar("open")
+def test_open_styles_vary_and_keep_all_slot_information(style, class_id):
+    g = InstructionGrammar(style)
     rng = np.random.default_rng(0)
     for direction_index in range(len(DIRECTIONS.get(class_id, [None]))):
         slots = _slots(class_id, direction_index)
         if class_id == "pass":
             slots["side"] = "right"
         texts = {g.render(class_id, slots, rng) for _ in range(60)}
-        assert len(texts) >= 5
+        assert len(texts) >= 4
         for text in texts:
-            _expected_words(class_id, slots, text)
+            _expected_words(style, class_id, slots, text)
             assert text[0].isupper() and text.endswith(".") and "{" not in text and text.isascii()
+
+
+def test_heldout_reads_front_and_back_as_near_and_far():
+    g = InstructionGrammar("heldout")
+    rng = np.random.default_rng(0)
+    texts = [g.render("approach", {"object": "the red car", "side": side}, rng) for side in ("front", "back")]
+    assert "near flank" in texts[0] and "far flank" in texts[1], texts
+
+
+def test_mixed_draws_fixed_or_open_train_per_instruction():
+    g, fixed = InstructionGrammar("mixed"), InstructionGrammar("fixed")
+    rng = np.random.default_rng(0)
+    slots = _slots("shift")
+    texts = [g.render("shift", slots, rng) for _ in range(200)]
+    n_fixed = texts.count(fixed.render("shift", slots))
+    assert 60 <= n_fixed <= 140  # about half
+    open_words = ins.style_words("open")
+    for text in texts:
+        words = set(re.findall(r"[^\W\d_]+", text.lower()))
+        assert words <= open_words | ins.style_words("fixed"), text
 
 
 def test_open_is_reproducible_from_the_rng_seed():
@@ -109,17 +133,23 @@ def test_open_is_reproducible_from_the_rng_seed():
     assert len(set(a)) == 1
 
 
-def test_open_patterns_and_fixed_templates_are_complete():
+@pytest.mark.parametrize("style", ["open", "heldout"])
+def test_open_patterns_and_fixed_templates_are_complete(style):
     # Every built-in phrasing must state every slot: the same check a user file gets.
     for class_id, template in ins.FIXED_TEMPLATES.items():
         ins._check_template(Path("<builtin>"), class_id, template)
-    assert set(ins.OPEN_PATTERNS) == set(CLASS_SLOTS) == set(ins.FIXED_TEMPLATES)
-    for class_id, patterns in ins.OPEN_PATTERNS.items():
+    phrasing = PHRASINGS[style]
+    assert set(phrasing.patterns) == set(CLASS_SLOTS) == set(ins.FIXED_TEMPLATES)
+    assert set(phrasing.directions) == {d for values in DIRECTIONS.values() for d in values}
+    assert set(phrasing.sides) == set(ins.SIDES)
+    for units in (phrasing.distance_units, phrasing.angle_units):
+        assert sum(p for _, p in units) == pytest.approx(1.0)
+    for class_id, patterns in phrasing.patterns.items():
         assert len(patterns) >= 4
         for pattern in patterns:
             fields = set(ins._fields(pattern))
             assert set(CLASS_SLOTS[class_id]) <= fields, pattern
-            assert fields - set(CLASS_SLOTS[class_id]) <= set(ins._SYNONYMS), pattern
+            assert fields - set(CLASS_SLOTS[class_id]) <= set(phrasing.synonyms), pattern
 
 
 INDOOR_STEPS = [
@@ -137,8 +167,9 @@ def test_render_sequence_fixed():
     assert g.render_sequence(INDOOR_STEPS[:1]) == g.render(*INDOOR_STEPS[0]) == "Fly forward 2.5 meters."
 
 
-def test_render_sequence_open_keeps_step_order_and_fits_the_token_budget():
-    g = InstructionGrammar("open")
+@pytest.mark.parametrize("style", ["open", "heldout"])
+def test_render_sequence_open_keeps_step_order_and_fits_the_token_budget(style):
+    g = InstructionGrammar(style)
     rng = np.random.default_rng(3)
     longest = 0
     steps = INDOOR_STEPS + [("lateral", {"distance": 1.5, "direction": "right"})]
@@ -176,9 +207,10 @@ def test_bad_slots_raise(class_id, slots, match):
         InstructionGrammar("fixed").render(class_id, slots)
 
 
-def test_open_needs_an_rng_and_sequences_need_steps():
+@pytest.mark.parametrize("style", ["open", "heldout", "mixed"])
+def test_drawn_styles_need_an_rng_and_sequences_need_steps(style):
     with pytest.raises(ValueError, match="needs an rng"):
-        InstructionGrammar("open").render("turn", {"object": "the car"})
+        InstructionGrammar(style).render("turn", {"object": "the car"})
     with pytest.raises(ValueError, match="at least one"):
         InstructionGrammar("fixed").render_sequence([])
 
@@ -241,5 +273,6 @@ def test_bad_user_files(tmp_path, name, content, match):
 
 
 def test_missing_user_file(tmp_path):
-    with pytest.raises(ValueError, match=r"is neither 'fixed', 'open' nor an existing YAML/JSON file"):
+    styles = r"is neither a built-in style \(fixed, open, heldout, mixed\) nor an existing YAML/JSON file"
+    with pytest.raises(ValueError, match=styles):
         InstructionGrammar(str(tmp_path / "nope.yaml"))
