@@ -127,13 +127,21 @@ def episode_rng(task: str, split: str, episode_id: int, attempt: int = 0) -> np.
     return np.random.default_rng([salt, SPLITS.index(split), int(episode_id), int(attempt)])
 
 
-def pick_phrase(phrases: tuple[str, ...], instructions: str, rng: np.random.Generator) -> str:
-    """The first (canonical) phrase for ``"fixed"``, a random one for ``"open"``."""
+def pick_phrase(phrases: tuple[str, ...], heldout: tuple[str, ...], instructions: str,
+                rng: np.random.Generator) -> str:
+    """The first (canonical) of ``phrases`` for ``"fixed"``, a random one of them for ``"open"`` (the
+    train phrasings), a random one of ``heldout`` for ``"heldout"``.
+
+    The held-out phrases share no verb or noun with the train ones, only function words, the lane
+    sides "left" and "right", the object nouns ("car", "lane") and slot values (the drone grammar's
+    protocol, :mod:`~sb3_worldvln.envs.instructions`; a test lists the shared words).
+    """
     if instructions == "fixed":
         return phrases[0]
-    if instructions == "open":
-        return phrases[int(rng.integers(len(phrases)))]
-    raise ValueError(f"instructions={instructions!r} must be 'fixed' or 'open' for the driving tasks")
+    if instructions in ("open", "heldout"):
+        options = phrases if instructions == "open" else heldout
+        return options[int(rng.integers(len(options)))]
+    raise ValueError(f"instructions={instructions!r} must be 'fixed', 'open' or 'heldout' for the driving tasks")
 
 
 class _DrivingEnv(gym.Env):
@@ -155,7 +163,7 @@ class _DrivingEnv(gym.Env):
             raise ValueError(f"render_mode={render_mode!r} is not supported; valid: None, 'rgb_array'")
         if split not in SPLITS:
             raise ValueError(f"split={split!r} is not one of {SPLITS}")
-        pick_phrase(("",), instructions, np.random.default_rng(0))  # validates the value
+        pick_phrase(("",), ("",), instructions, np.random.default_rng(0))  # validates the value
         self.config = DrivingConfig(**config)
         self.split = split
         self.instructions = instructions
@@ -437,6 +445,19 @@ HIGHWAY_PHRASES: dict[str, tuple[str, ...]] = {
     "exit": ("Take the exit.", "Take the next exit on the right.", "Leave the highway at the exit.",
              "Exit the highway."),
 }
+HIGHWAY_HELDOUT_PHRASES: dict[str, tuple[str, ...]] = {
+    "lane_left": ("Shift a lane to the left.", "Steer across to the adjacent lane, left-hand side.",
+                  "Occupy the neighbouring lane to the left."),
+    "lane_right": ("Shift a lane to the right.", "Steer across to the adjacent lane, right-hand side.",
+                   "Occupy the neighbouring lane to the right."),
+    "keep_lane": ("Remain within the present lane.", "Continue without leaving the present lane.",
+                  "Cruise on, sticking to the present lane."),
+    "overtake": ("Pull out past the leading car.", "Accelerate beyond the leading car.", "Go by the leading car."),
+    "follow": ("Trail the leading car, leaving a sensible gap.", "Tail the leading car with a sensible gap.",
+               "Track the leading car from a sensible gap."),
+    "exit": ("Turn off at the upcoming ramp.", "Quit the motorway via the off-ramp.", "Depart the road at the ramp."),
+}
+"""The held-out phrasings of each class (style ``"heldout"``, for evaluation only)."""
 HIGHWAY_CLASSES = tuple(HIGHWAY_PHRASES)
 
 
@@ -490,7 +511,7 @@ class HighwayInstructEnv(_DrivingEnv):
 
     ## Starting state
     ``reset(seed, options={"episode_id": i, "split": "train" | "val" | "test", "instructions":
-    "fixed" | "open"})`` reproduces traffic, class and phrasing bit for bit: highway-env's RNG is
+    "fixed" | "open" | "heldout"})`` reproduces traffic, class and phrasing bit for bit: highway-env's RNG is
     seeded from (task, split, episode id). Without an ``episode_id`` one is drawn from ``seed``.
 
     ## Episode end
@@ -551,7 +572,8 @@ class HighwayInstructEnv(_DrivingEnv):
         self.start_lane = ego.lane_index
         offset = {"lane_left": -1, "lane_right": 1}.get(class_id, 0)
         self.target_lane = (_from, _to, lane_id + offset)
-        self.instruction_text = pick_phrase(HIGHWAY_PHRASES[class_id], instructions, rng)
+        self.instruction_text = pick_phrase(HIGHWAY_PHRASES[class_id], HIGHWAY_HELDOUT_PHRASES[class_id], instructions,
+                                            rng)
         self.kept_lane = True
         self.stayed_behind = True
         return True
@@ -760,6 +782,12 @@ PARKING_PHRASES = (
     "Find spot number {n} on the {row} row and park there.",
     "Go to the {row} row and park in space {n}.",
 )
+PARKING_HELDOUT_PHRASES = (
+    "Leave the vehicle inside bay {n} on the {row} side.",
+    "Stop inside bay {n}, {row} side.",
+    "Settle the vehicle inside bay {n} of the {row} side.",
+)
+"""Held-out phrasings of the spot (style ``"heldout"``, for evaluation only)."""
 NUM_SPOTS = 14
 
 
@@ -818,7 +846,7 @@ class ParkingInstructEnv(_DrivingEnv):
         self.inner.reset(seed=int(rng.integers(2**31)))
         self.set_goal(row, spot)
         self.class_id = f"park_{row}"
-        template = pick_phrase(PARKING_PHRASES, instructions, rng)
+        template = pick_phrase(PARKING_PHRASES, PARKING_HELDOUT_PHRASES, instructions, rng)
         self.instruction_text = template.format(n=spot, row=row)
         return True
 

@@ -25,9 +25,11 @@ is therefore split in two halves that a policy can be trained on and tested on a
 patterns, verbs ("travel", "proceed", "pivot", "orbit", ...), nouns ("flank", "terrain", "bearing"),
 direction words ("higher"/"lower" for up/down, "anticlockwise", "near"/"far" for the front/back
 side), units ("metres", "deg"), lead-ins and connectives ("; afterwards,") appear neither in Fixed nor
-in the train half, and the train half uses none of them. All of it is ordinary English, so a
-pretrained word-vector table knows it. What both halves share (:data:`SHARED_WORDS`, checked by a
-test to be exactly the overlap):
+in the train half, and the train half uses none of them. Nor does a held-out pattern repeat a Fixed
+or train one (of any class) with other words: blank every word but the shared ones below, and every
+synonym field, and no two match ("withdraw from {object}" would match "retreat from {object}", so it
+is not used). All of it is ordinary English, so a pretrained word-vector table knows it. What both
+halves share (:data:`SHARED_WORDS`, checked by a test to be exactly the overlap):
 
 * function words a sentence cannot do without (:data:`SHARED_FUNCTION_WORDS`: the, a, of, to, and,
   it, its, on, at, by, for, from, in, is, with, you, your, and the ``s`` of ``'s``);
@@ -300,11 +302,10 @@ OPEN_HELDOUT = Phrasing(
             "settle beside {object} at its {side} flank and {aim} it",
         ),
         "retreat": (
-            "withdraw from {object}",
-            "recede from {object}",
+            "withdraw to a greater distance from {object}",
             "increase your distance from {object}",
             "put some distance between you and {object}",
-            "{travel} farther from {object}",
+            "{travel} outward, widening the gap to {object}",
         ),
         "pass": (
             "skirt {object}'s {side} flank and {onward}",
@@ -337,7 +338,7 @@ OPEN_HELDOUT = Phrasing(
             "sidestep {distance} at a bearing {angle} {direction} of your nose, not swivelling",
         ),
         "rotate": (
-            "pivot {angle} to your {direction}",
+            "pivot {angle} {direction} while hovering",
             "staying put, swivel {direction} through {angle}",
             "hover and swing {angle} {direction}",
             "alter your orientation by {angle}, pivoting {direction}",
@@ -355,25 +356,25 @@ OPEN_HELDOUT = Phrasing(
             "alter your altitude by {distance}, ending {direction} than you started, {angle} from level flight",
         ),
         "forward": (
-            "{travel} {distance} onward",
+            "{travel} onward for {distance}",
             "push on for {distance}",
             "{travel} {distance} nose first",
             "press on for {distance}",
         ),
         "yaw": (
-            "pivot {direction} {angle}",
-            "swivel {angle} to your {direction}",
             "swing {direction} through {angle}",
             "alter your orientation by {angle}, pivoting {direction}",
+            "hover and pivot {angle}, nose swinging {direction}",
+            "swivel through {angle} with your nose swinging {direction}",
         ),
         "vertical": (
-            "get {distance} {direction}",
-            "{travel} {distance} {direction}",
+            "hover {distance} {direction} than at present",
+            "{travel} {direction}, {distance} in all",
             "alter your altitude by {distance}, ending {direction} than you started",
             "finish {distance} {direction} than you started",
         ),
         "lateral": (
-            "sidestep {distance} to your {direction}",
+            "sidestep {direction} for {distance}",
             "drift {direction} by {distance}, nose fixed",
             "{travel} {distance} to your {direction} and do not swivel",
             "edge {distance} to your {direction}, nose fixed",

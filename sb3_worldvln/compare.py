@@ -69,6 +69,11 @@ class CompareConfig:
     :param curve_points: validation evaluations during each RL stage (plus one at its start).
     :param curve_episodes: validation episodes per curve point.
     :param height, width: frame size of every env and model.
+    :param instructions: phrasing of the demonstrations and of the RL envs' episodes: ``"fixed"``,
+        ``"open"`` (the train phrasings), ``"mixed"`` or a user file; never the held-out phrasings
+        (:mod:`sb3_worldvln.envs.instructions`).
+    :param eval_instructions: phrasing of the validation curves and the final table (any style,
+        ``"heldout"`` included, or a user file).
     """
 
     suite: str = "uavflow"
@@ -92,6 +97,8 @@ class CompareConfig:
     curve_episodes: int = 60
     height: int = 32
     width: int = 32
+    instructions: str = "fixed"
+    eval_instructions: str = "fixed"
 
     def __post_init__(self) -> None:
         self.methods, self.seeds = tuple(self.methods), tuple(int(s) for s in self.seeds)
@@ -110,6 +117,11 @@ class CompareConfig:
         for name in ("sft_minutes", "bc_seconds"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name}={getattr(self, name)} must be > 0")
+        from sb3_worldvln.envs.instructions import InstructionGrammar, check_training_source
+
+        check_training_source(self.instructions, "instructions")
+        for source in (self.instructions, self.eval_instructions):
+            InstructionGrammar(source)  # a bad style or template file fails before hours of training
 
     @property
     def env_config(self) -> dict:
@@ -135,13 +147,15 @@ class Comparison:
         from sb3_worldvln.sft import collect_demonstrations
 
         manifest = collect_demonstrations(self.config.suite, self.demo_dir, self.config.demo_episodes,
-                                          progress=self.progress, **self.config.env_config)
+                                          instructions=self.config.instructions, progress=self.progress,
+                                          **self.config.env_config)
         return int(manifest["samples"])
 
     def _env(self, seed: int):
         from sb3_worldvln.envs.vec_env import AerialVLNVecEnv
 
-        env = AerialVLNVecEnv(self.config.n_envs, suite=self.config.suite, **self.config.env_config)
+        env = AerialVLNVecEnv(self.config.n_envs, suite=self.config.suite, instructions=self.config.instructions,
+                              **self.config.env_config)
         env.seed(seed)
         return env
 
@@ -149,8 +163,8 @@ class Comparison:
         from sb3_worldvln.evaluation import SB3Policy, evaluate
 
         start = time.perf_counter()
-        summary = evaluate(SB3Policy(model), self.config.suite, split, episodes=episodes, progress=False,
-                           **self.config.env_config).summary()
+        summary = evaluate(SB3Policy(model), self.config.suite, split, self.config.eval_instructions,
+                           episodes=episodes, progress=False, **self.config.env_config).summary()
         self.eval_seconds += time.perf_counter() - start  # kept out of the methods' wall time
         return summary
 
@@ -266,8 +280,9 @@ class Comparison:
     def baselines(self) -> list[dict]:
         from sb3_worldvln.evaluation import BASELINES, evaluate
 
-        return [evaluate(cls(), self.config.suite, self.config.eval_split, episodes=self.config.eval_episodes,
-                         progress=False, **self.config.env_config).summary() for cls in BASELINES.values()]
+        return [evaluate(cls(), self.config.suite, self.config.eval_split, self.config.eval_instructions,
+                         episodes=self.config.eval_episodes, progress=False, **self.config.env_config).summary()
+                for cls in BASELINES.values()]
 
     def run(self) -> dict:
         """Everything: demonstrations, every method and seed, baselines; writes the report files."""
@@ -314,7 +329,9 @@ def format_report(report: dict) -> str:
         f"Budget per method: {report['budget_segments']} environment segments ({report['demo_segments']} in "
         f"{config['demo_episodes']} oracle demonstrations + {config['rl_timesteps']} RL); stage 1 "
         f"{config['sft_minutes']:g} min per variant; preset `{config['preset']}`, {config['height']}x"
-        f"{config['width']} frames; seeds {list(config['seeds'])}. Mean +- std over seeds.",
+        f"{config['width']} frames; seeds {list(config['seeds'])}; instructions: trained on "
+        f"{config.get('instructions', 'fixed')}, evaluated on {config.get('eval_instructions', 'fixed')}. "
+        "Mean +- std over seeds.",
         "",
         "| method | SR % | NE m | nDTW | env segments | wall time s |",
         "|---|---|---|---|---|---|",
@@ -419,6 +436,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--eval-episodes", type=int, default=defaults.eval_episodes)
     parser.add_argument("--curve-points", type=int, default=defaults.curve_points)
     parser.add_argument("--resolution", type=int, default=defaults.height, help="frame height and width")
+    parser.add_argument("--instructions", default=defaults.instructions,
+                        help="phrasing trained on (demonstrations and RL): fixed, open (the train phrasings), mixed "
+                             "or a template file; never heldout (default: %(default)s)")
+    parser.add_argument("--eval-instructions", default=defaults.eval_instructions,
+                        help="phrasing of the curves and the final table: fixed, open, heldout, mixed or a template "
+                             "file (default: %(default)s)")
     parser.add_argument("--threads", type=int, default=None,
                         help="torch CPU threads (default: torch's choice; 1 on a machine shared with other jobs, "
                              "where 2 threads on a busy core ran stage 1 up to 20x slower)")
@@ -432,7 +455,8 @@ def run(args: argparse.Namespace) -> int:
     config = CompareConfig(suite=args.suite, methods=tuple(args.methods), seeds=tuple(args.seeds),
                            demo_episodes=args.demo_episodes, sft_minutes=args.sft_minutes, preset=args.preset,
                            rl_timesteps=args.rl_timesteps, eval_episodes=args.eval_episodes,
-                           curve_points=args.curve_points, height=args.resolution, width=args.resolution)
+                           curve_points=args.curve_points, height=args.resolution, width=args.resolution,
+                           instructions=args.instructions, eval_instructions=args.eval_instructions)
     report = Comparison(config, args.out).run()
     print("\n" + format_report(report))
     print(f"\nwrote {args.out}/report.md, results.json, curves.png")
