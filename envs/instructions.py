@@ -370,13 +370,13 @@ OPEN_HELDOUT = Phrasing(
         "vertical": (
             "hover {distance} {direction} than at present",
             "{travel} {direction}, {distance} in all",
-            "alter your altitude by {distance}, ending {direction} than you started",
+            "alter your altitude by {distance}, ending {direction}",
             "finish {distance} {direction} than you started",
         ),
         "lateral": (
             "sidestep {direction} for {distance}",
             "drift {direction} by {distance}, nose fixed",
-            "{travel} {distance} to your {direction} and do not swivel",
+            "{travel} {distance} to your {direction}, no swivelling",
             "edge {distance} to your {direction}, nose fixed",
         ),
     },
@@ -393,7 +393,7 @@ OPEN_HELDOUT = Phrasing(
     angle_units=(("deg", 1.0),),
     lead_ins=("hey, ", "well, ", "listen, "),
     lead_in_prob=0.3,
-    connectives=("; afterwards, ", ". Afterwards, ", ", and afterwards ", ", and once finished, ",
+    connectives=("; afterwards, ", ". Afterwards, ", ", and afterwards ", ", once finished, ",
                  "; subsequently, ", ". Subsequently, "),
 )
 """The held-out half of the Open grammar: style ``"heldout"``, for evaluation only."""

@@ -199,3 +199,16 @@ def test_old_open_demonstrations_are_refused(tmp_path):
     (tmp_path / "manifest.json").write_text(json.dumps(manifest))
     with pytest.raises(ValueError, match="from before the train/held-out split"):
         collect_demonstrations("uavflow", tmp_path, 2, n_envs=2, progress=False, instructions="mixed", **ENV)
+
+
+def test_single_envs_expose_their_style_and_highway_resets_heldout():
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    from sb3_worldvln.envs.aerial_vln import AerialVLNEnv
+
+    with pytest.raises(ValueError, match="GRPO's env instructions='heldout'"):
+        GRPO("MultiInputPolicy", DummyVecEnv([lambda: AerialVLNEnv(instructions="heldout", **ENV)] * 2), group_size=2)
+    env = highway.HighwayInstructEnv(classes=["exit"], instructions="heldout")
+    texts = {env.reset(options={"episode_id": i})[1]["instruction_text"] for i in range(6)}
+    env.close()
+    assert texts <= set(highway.HIGHWAY_HELDOUT_PHRASES["exit"]) and len(texts) > 1
