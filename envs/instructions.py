@@ -327,7 +327,7 @@ OPEN_HELDOUT = Phrasing(
         ),
         "move": (
             "{travel} nearer to {object} and {pause} {distance} short of it",
-            "get within {distance} of {object} and {pause}",
+            "come to {distance} from {object} and {pause}",
             "{travel} nearer {object}, finishing {distance} short of it",
             "draw near {object} but remain {distance} short of it",
         ),
