@@ -574,7 +574,7 @@ def load_user_templates(path: str | os.PathLike) -> dict[str, tuple[str, ...]]:
     """Read and validate a user instruction file (``.json``: JSON; anything else: YAML).
 
     :return: class id -> templates, for the classes the file lists.
-    :raises ValueError: unreadable or unparsable file, unknown class, empty or non-list entry,
+    :raises ValueError: (one line) unreadable or unparsable file, unknown class, empty or non-list entry,
         non-string template, bad braces, a slot the class does not have, a missing slot.
     """
     path = Path(path)
@@ -589,6 +589,8 @@ def load_user_templates(path: str | os.PathLike) -> dict[str, tuple[str, ...]]:
         data = json.loads(text) if is_json else yaml.safe_load(text)
     except UnicodeDecodeError as exc:
         raise ValueError(f"{path}: not UTF-8 text ({exc.reason} at byte {exc.start})") from exc
+    except OSError as exc:
+        raise ValueError(f"{path}: cannot be read ({exc.strerror})") from exc
     except (json.JSONDecodeError, yaml.YAMLError) as exc:
         raise ValueError(f"{path}: not valid {'JSON' if is_json else 'YAML'}: {_parse_error(exc)}") from exc
     valid_classes = ", ".join(CLASS_SLOTS)

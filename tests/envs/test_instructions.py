@@ -276,3 +276,15 @@ def test_missing_user_file(tmp_path):
     styles = r"is neither a built-in style \(fixed, open, heldout, mixed\) nor an existing YAML/JSON file"
     with pytest.raises(ValueError, match=styles):
         InstructionGrammar(str(tmp_path / "nope.yaml"))
+
+
+def test_unreadable_user_file_is_a_value_error(tmp_path, monkeypatch):
+    path = tmp_path / "locked.yaml"
+    path.write_text("turn: ['Face {object}']\n")
+
+    def refuse(self, *args, **kwargs):
+        raise PermissionError(13, "Permission denied", str(self))
+
+    monkeypatch.setattr(Path, "read_text", refuse)
+    with pytest.raises(ValueError, match=r"locked\.yaml: cannot be read \(Permission denied\)"):
+        InstructionGrammar(path)
