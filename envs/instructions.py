@@ -393,7 +393,7 @@ OPEN_HELDOUT = Phrasing(
     angle_units=(("deg", 1.0),),
     lead_ins=("hey, ", "well, ", "listen, "),
     lead_in_prob=0.3,
-    connectives=("; afterwards, ", ". Afterwards, ", ", and afterwards ", ", once finished, ",
+    connectives=("; afterwards, ", ". Afterwards, ", ", and afterwards ", ", once done, ",
                  "; subsequently, ", ". Subsequently, "),
 )
 """The held-out half of the Open grammar: style ``"heldout"``, for evaluation only."""
