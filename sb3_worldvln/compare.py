@@ -74,6 +74,8 @@ class CompareConfig:
         (:mod:`sb3_worldvln.envs.instructions`).
     :param eval_instructions: phrasing of the validation curves and the final table (any style,
         ``"heldout"`` included, or a user file).
+    :param tokenizer: instruction tokenizer of every env, ``"hashed"`` or ``"glove"`` (whose pretrained
+        vectors the WorldVLN models then read; :mod:`sb3_worldvln.envs.text`).
     """
 
     suite: str = "uavflow"
@@ -99,6 +101,7 @@ class CompareConfig:
     width: int = 32
     instructions: str = "fixed"
     eval_instructions: str = "fixed"
+    tokenizer: str = "hashed"
 
     def __post_init__(self) -> None:
         self.methods, self.seeds = tuple(self.methods), tuple(int(s) for s in self.seeds)
@@ -118,14 +121,16 @@ class CompareConfig:
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name}={getattr(self, name)} must be > 0")
         from sb3_worldvln.envs.instructions import InstructionGrammar, check_training_source
+        from sb3_worldvln.envs.text import canonical_tokenizer_name
 
         check_training_source(self.instructions, "instructions")
+        canonical_tokenizer_name(self.tokenizer)
         for source in (self.instructions, self.eval_instructions):
             InstructionGrammar(source)  # a bad style or template file fails before hours of training
 
     @property
     def env_config(self) -> dict:
-        return {"height": self.height, "width": self.width}
+        return {"height": self.height, "width": self.width, "tokenizer": self.tokenizer}
 
 
 class Comparison:
@@ -442,6 +447,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--eval-instructions", default=defaults.eval_instructions,
                         help="phrasing of the curves and the final table: fixed, open, heldout, mixed or a template "
                              "file (default: %(default)s)")
+    parser.add_argument("--tokenizer", default=defaults.tokenizer, choices=("hashed", "glove"),
+                        help="instruction tokenizer of every env: hashed word ids, or the GloVe vocabulary whose "
+                             "pretrained vectors the WorldVLN models read (default: %(default)s)")
     parser.add_argument("--threads", type=int, default=None,
                         help="torch CPU threads (default: torch's choice; 1 on a machine shared with other jobs, "
                              "where 2 threads on a busy core ran stage 1 up to 20x slower)")
@@ -456,7 +464,8 @@ def run(args: argparse.Namespace) -> int:
                            demo_episodes=args.demo_episodes, sft_minutes=args.sft_minutes, preset=args.preset,
                            rl_timesteps=args.rl_timesteps, eval_episodes=args.eval_episodes,
                            curve_points=args.curve_points, height=args.resolution, width=args.resolution,
-                           instructions=args.instructions, eval_instructions=args.eval_instructions)
+                           instructions=args.instructions, eval_instructions=args.eval_instructions,
+                           tokenizer=args.tokenizer)
     report = Comparison(config, args.out).run()
     print("\n" + format_report(report))
     print(f"\nwrote {args.out}/report.md, results.json, curves.png")

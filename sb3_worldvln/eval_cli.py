@@ -37,7 +37,9 @@ from sb3_worldvln import evaluation as ev
 from sb3_worldvln.checkpoints import load_model
 from sb3_worldvln.distributions import DETERMINISTIC_MODES
 from sb3_worldvln.envs.instructions import STYLES, InstructionGrammar
+from sb3_worldvln.envs.spaces import instruction_tokenizer
 from sb3_worldvln.io import atomic_write_text
+from sb3_worldvln.vocabulary import template_texts, warn_unknown_words
 
 SUITES = ("uavflow", "indoor")
 SPLITS = ("val", "test")
@@ -84,6 +86,9 @@ def run(args: argparse.Namespace) -> int:
         env_config = _env_config(args, model)
         if args.deterministic_mode is not None:
             _set_deterministic_mode(model, args.deterministic_mode)
+        for style in args.instructions:
+            if style not in STYLES:  # a user's file: say which of its words the model cannot read
+                warn_unknown_words(model, template_texts(style), style)
     except (ValueError, FileNotFoundError) as err:
         print(f"sb3-worldvln eval: error: {err}")
         return 2
@@ -146,9 +151,10 @@ def parse_styles(values: Sequence[str]) -> list[str]:
 # ------------------------------------------------------------------------------------------ models
 
 
-def model_env_config(model) -> dict[str, int]:
+def model_env_config(model) -> dict[str, Any]:
     """Env config fields implied by a model's spaces: frames (T, H, W, 3) -> height, width,
-    context_frames = T - 1; instruction (L,) -> instruction_len, vocab_size; action (K, A) -> segment_len.
+    context_frames = T - 1; instruction (L,) -> instruction_len, vocab_size, tokenizer; action (K, A) ->
+    segment_len.
 
     :raises ValueError: if the model was not trained on the simulator's spaces.
     """
@@ -163,10 +169,10 @@ def model_env_config(model) -> dict[str, int]:
                          f"{obs_space}, {action_space}")
     return dict(height=int(frames[1]), width=int(frames[2]), context_frames=int(frames[0]) - 1,
                 instruction_len=int(instruction.shape[0]), vocab_size=int(np.max(instruction.high)) + 1,
-                segment_len=int(action_space.shape[0]))
+                tokenizer=instruction_tokenizer(instruction), segment_len=int(action_space.shape[0]))
 
 
-def _env_config(args: argparse.Namespace, model) -> dict[str, int]:
+def _env_config(args: argparse.Namespace, model) -> dict[str, Any]:
     given = {name: getattr(args, name) for name in ENV_FLAGS if getattr(args, name) is not None}
     if model is None:
         return given

@@ -1,0 +1,47 @@
+"""A pretrained-vector policy through the commands: eval rebuilds the model's tokenizer, names the words of
+a user's file it does not know, and compare passes the tokenizer to every env."""
+
+import json
+
+import pytest
+import torch
+from stable_baselines3 import PPO
+
+from sb3_worldvln.cli import main
+from sb3_worldvln.compare import CompareConfig
+from sb3_worldvln.env_util import make_vec_env
+from sb3_worldvln.eval_cli import model_env_config
+from sb3_worldvln.policy import WorldVLNPolicy
+
+ENV = dict(height=32, width=32, context_frames=4, segment_len=4, max_segments=2)
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def test_eval_rebuilds_the_glove_env_and_names_unknown_words(tmp_path, capsys):
+    env = make_vec_env("worldvln/UAVFlow-v0", n_envs=2, seed=0, env_kwargs={**ENV, "tokenizer": "glove"})
+    model = PPO(WorldVLNPolicy, env, n_steps=2, batch_size=4, n_epochs=1, policy_kwargs=dict(preset="tiny"))
+    model.save(tmp_path / "glove.zip")
+    assert model_env_config(model)["tokenizer"] == "glove-v1"
+    phrasings = tmp_path / "mine.yaml"
+    phrasings.write_text("retreat:\n  - 'Skedaddle away from {object}, zorblax.'\n")
+    out = tmp_path / "out.json"
+    rc = main(["eval", "--model", str(tmp_path / "glove.zip"), "--split", "val", "--episodes", "2", "--n-envs", "2",
+               "--instructions", f"fixed,{phrasings}", "--json", str(out), "--no-progress"])
+    assert rc == 0
+    err = capsys.readouterr().err
+    assert f"does not know these words of {phrasings}: skedaddle, zorblax (tokenizer glove-v1)" in err
+    report = json.loads(out.read_text())
+    assert set(report["rows"]) == {"fixed", str(phrasings)} and report["env_config"]["tokenizer"] == "glove-v1"
+
+
+def test_compare_config_carries_the_tokenizer_to_every_env():
+    assert CompareConfig(tokenizer="glove").env_config["tokenizer"] == "glove"
+    with pytest.raises(ValueError, match="tokenizer='bert' is not one of"):
+        CompareConfig(tokenizer="bert")
