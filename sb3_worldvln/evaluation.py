@@ -21,6 +21,7 @@ from tqdm.auto import tqdm
 from sb3_worldvln.envs import metrics
 from sb3_worldvln.envs.config import EnvConfig
 from sb3_worldvln.envs.core import SimulatorCore
+from sb3_worldvln.envs.spaces import observation_space
 from sb3_worldvln.envs.tasks import INDOOR_DIFFICULTIES, UAVFLOW_CLASSES, episode_category, num_episodes
 
 SUITE_ALIASES = {"uavflow": "uavflow", "indoor": "indoor", "worldvln/UAVFlow-v0": "uavflow",
@@ -129,12 +130,18 @@ def evaluate(policy: Policy, suite: str, split: str = "test", instructions: str 
         ids, or None for the whole split.
     :param n_envs: episodes simulated side by side.
     :param env_config: :class:`~sb3_worldvln.envs.config.EnvConfig` fields (must match the model's).
+    :raises ValueError: if ``policy`` wraps a model whose observation space is not this env's (another
+        frame size, or instruction ids of another tokenizer, which would read as other words).
     """
     if suite not in SUITE_ALIASES:
         raise ValueError(f"suite={suite!r} is not valid; choose one of {sorted(SUITE_ALIASES)}")
     suite = SUITE_ALIASES[suite]
     ids = _episode_ids(suite, split, episodes)
     config = EnvConfig.from_kwargs(suite=suite, **env_config)
+    model_space = getattr(getattr(policy, "model", None), "observation_space", None)
+    if model_space is not None and model_space != observation_space(config):
+        raise ValueError(f"the model's observation space {model_space} is not the env's {observation_space(config)}; "
+                         "build the env from the model (sb3_worldvln.eval_cli.model_env_config)")
     n_envs = max(1, min(n_envs, len(ids)))
     core = SimulatorCore(config, n_envs, split=split, instructions=instructions)
     result = EvalResult(suite, split, instructions, name or getattr(policy, "name", type(policy).__name__))

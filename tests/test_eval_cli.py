@@ -90,7 +90,8 @@ def test_saved_model_is_evaluated_in_its_own_env_config(tmp_path, saved_models, 
     rc, report = _eval(tmp_path, "--model", saved_models[algo], "--split", "val", "--episodes", "3",
                        "--seeds", "0", "1", "--n-envs", "3")
     assert rc == 0 and set(report) >= KEYS and report["episodes"] == 3
-    expected = dict(height=32, width=32, context_frames=4, segment_len=4, instruction_len=48, vocab_size=4096)
+    expected = dict(height=32, width=32, context_frames=4, segment_len=4, instruction_len=48, vocab_size=4096,
+                    tokenizer="hashed-v1")
     assert report["env_config"] == expected
     assert report["policy"] == algo and not report["stochastic"]
     # Deterministic actions on exact episodes: every seed scores the same.

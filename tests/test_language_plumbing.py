@@ -45,3 +45,13 @@ def test_compare_config_carries_the_tokenizer_to_every_env():
     assert CompareConfig(tokenizer="glove").env_config["tokenizer"] == "glove"
     with pytest.raises(ValueError, match="tokenizer='bert' is not one of"):
         CompareConfig(tokenizer="bert")
+
+
+def test_evaluate_refuses_a_model_whose_tokenizer_is_not_the_envs():
+    from sb3_worldvln.evaluation import SB3Policy, evaluate
+
+    env = make_vec_env("worldvln/UAVFlow-v0", n_envs=2, seed=0, env_kwargs={**ENV, "tokenizer": "glove"})
+    model = PPO(WorldVLNPolicy, env, n_steps=2, batch_size=4, n_epochs=1, policy_kwargs=dict(preset="tiny"))
+    with pytest.raises(ValueError, match="tokenizer='glove-v1'.*tokenizer='hashed-v1'.*model_env_config"):
+        evaluate(SB3Policy(model), "uavflow", "val", episodes=2, progress=False, **ENV)
+    assert evaluate(SB3Policy(model), "uavflow", "val", episodes=2, progress=False, **ENV, tokenizer="glove").episodes
