@@ -12,6 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from sb3_worldvln.envs import metrics
+from sb3_worldvln.envs.checks import check_action_values, check_reset_options
 from sb3_worldvln.envs.config import SPLITS, EnvConfig
 from sb3_worldvln.envs.geometry import apply_waypoints_batch, to_local, wrap_angle
 from sb3_worldvln.envs.instructions import InstructionGrammar
@@ -81,16 +82,10 @@ class SimulatorCore:
         ``episode_id`` a train-split id is drawn from that slot's ``rng``.
         """
         for i, rng, opts in zip(indices, rngs, options, strict=True):
-            opts = dict(opts or {})
-            unknown = set(opts) - {"episode_id", "split", "instructions"}
-            if unknown:
-                raise ValueError(f"unknown reset options {sorted(unknown)}; valid: episode_id, split, "
-                                 f"instructions")
+            opts = check_reset_options(opts, SPLITS)
             split = opts.get("split", self.default_split)
             if "episode_id" in opts:
                 episode_id = opts["episode_id"]
-                if isinstance(episode_id, bool) or not isinstance(episode_id, (int, np.integer)):
-                    raise ValueError(f"episode_id must be an int, got {episode_id!r}")
             elif split == "train":
                 episode_id = int(rng.integers(_TRAIN_ID_RANGE))
             else:
@@ -142,19 +137,9 @@ class SimulatorCore:
         """Validate a (N, K, A) action batch: clear errors for the wrong shape or non-finite values."""
         expected = (self.num_slots, self.config.segment_len, ACTION_DIM)
         actions = np.asarray(actions)
-        if actions.shape != expected:
-            if actions.size == int(np.prod(expected)) and actions.ndim == 2:
-                actions = actions.reshape(expected)  # SB3 may hand over flattened Box actions
-            else:
-                raise ValueError(f"actions have shape {actions.shape}; expected {expected} "
-                                 f"(n_envs, K waypoints, dx/dy/dz/dyaw)")
-        if not np.issubdtype(actions.dtype, np.number):
-            raise ValueError(f"actions must be numeric, got dtype {actions.dtype}")
-        bad = ~np.isfinite(actions)
-        if bad.any():
-            where = np.argwhere(bad)[0].tolist()
-            raise ValueError(f"actions contain NaN or inf (first at index {where}); nothing was executed")
-        return np.clip(actions.astype(np.float64), -1.0, 1.0)
+        if actions.shape != expected and actions.size == int(np.prod(expected)) and actions.ndim == 2:
+            actions = actions.reshape(expected)  # SB3 may hand over flattened Box actions
+        return check_action_values(actions, expected, "n_envs, K waypoints, dx/dy/dz/dyaw")
 
     def step(self, actions: np.ndarray):
         """Execute one segment in every slot.

@@ -19,11 +19,11 @@ from collections import deque
 from dataclasses import dataclass
 from typing import Any
 
-import cv2
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from sb3_worldvln.envs.checks import check_action_values, check_reset_options
 from sb3_worldvln.envs.text import tokenize
 
 HIGHWAY_IDS: dict[str, str] = {
@@ -213,7 +213,17 @@ class _DrivingEnv(gym.Env):
         if inner.viewer is None:
             from highway_env.envs.common.graphics import EnvViewer
 
-            inner.viewer = EnvViewer(inner)
+            # SDL's display init probes the display servers, and Wayland's prints "XDG_RUNTIME_DIR is
+            # invalid" where there is none; the viewer draws on an offscreen Surface only, so SDL's dummy
+            # driver is all it needs (a driver the user chose is kept).
+            probe = "SDL_VIDEODRIVER" not in os.environ
+            if probe:
+                os.environ["SDL_VIDEODRIVER"] = "dummy"
+            try:
+                inner.viewer = EnvViewer(inner)
+            finally:
+                if probe:
+                    del os.environ["SDL_VIDEODRIVER"]
             # SDL_VIDEODRIVER=dummy makes the viewer skip all drawing (black frames); offscreen
             # drawing on a plain Surface needs no display, so always draw.
             inner.viewer.enabled = True
@@ -222,6 +232,8 @@ class _DrivingEnv(gym.Env):
         # render() arms highway-env's auto-render, which would redraw every intermediate simulation
         # step of the next step: we render exactly once per waypoint ourselves.
         inner.enable_auto_render = False
+        import cv2
+
         cfg = self.config
         return cv2.resize(image, (cfg.width, cfg.height), interpolation=cv2.INTER_AREA)
 
@@ -231,7 +243,7 @@ class _DrivingEnv(gym.Env):
     # ------------------------------------------------------------------------------ gym API
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
-        options = dict(options or {})
+        options = check_reset_options(options, SPLITS)
         split = options.get("split", self.split)
         if "episode_id" in options:
             episode_id = int(options["episode_id"])
@@ -261,10 +273,7 @@ class _DrivingEnv(gym.Env):
     def step(self, action):
         if not self._started:
             raise RuntimeError("call reset() before step()")
-        action = np.asarray(action, dtype=np.float64)
-        if action.shape != self.action_space.shape or not np.all(np.isfinite(action)):
-            raise ValueError(f"action must be finite with shape {self.action_space.shape}, got {action.shape}")
-        action = np.clip(action, -1.0, 1.0)
+        action = check_action_values(action, self.action_space.shape, "K waypoints, acceleration/steering")
         inner = self.inner
         success = False
         terminated = False
