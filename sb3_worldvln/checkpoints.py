@@ -10,7 +10,7 @@ def load_model(path: str, device: str = "cpu"):
     """Load an SB3 zip saved by GRPO or PPO (a stage-1 SFT checkpoint is a PPO zip).
 
     GRPO zips hold a ``ref_policy`` and are tried with ``GRPO.load`` first; everything else with
-    ``PPO.load`` first. :raises ValueError: naming why each algorithm could not read it.
+    ``PPO.load`` first. :raises ValueError: naming why each algorithm could not read it (one line).
     """
     from stable_baselines3 import PPO
 
@@ -29,4 +29,4 @@ def load_model(path: str, device: str = "cpu"):
             return algo.load(path, device=device)
         except Exception as err:  # noqa: BLE001 - any failure means "not this algorithm"; all are reported
             errors.append(f"{algo.__name__}.load: {type(err).__name__}: {err}")
-    raise ValueError(f"--model {path!r} could not be loaded as GRPO or PPO:\n  " + "\n  ".join(errors))
+    raise ValueError(f"--model {path!r} could not be loaded as GRPO or PPO: " + "; ".join(errors))

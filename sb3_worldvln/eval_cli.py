@@ -105,6 +105,8 @@ def _check_args(args: argparse.Namespace) -> None:
         raise ValueError(f"--episodes {args.episodes} must be >= 1")
     if args.n_envs < 1:
         raise ValueError(f"--n-envs {args.n_envs} must be >= 1")
+    if not all(0 <= seed < 2**32 for seed in args.seeds):
+        raise ValueError(f"--seeds {args.seeds}: every seed must be in [0, 2**32) (NumPy's and torch's range)")
     if len(set(args.seeds)) != len(args.seeds):
         raise ValueError(f"--seeds {args.seeds} repeats a seed")
 

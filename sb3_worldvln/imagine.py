@@ -16,10 +16,10 @@ import json
 import os
 
 import numpy as np
-import torch
 
 from sb3_worldvln.envs.config import EnvConfig
 from sb3_worldvln.envs.core import SimulatorCore
+from sb3_worldvln.errors import UsageError
 from sb3_worldvln.evaluation import SUITE_ALIASES
 
 
@@ -30,7 +30,6 @@ def env_config_for(model) -> dict:
                 segment_len=int(model.action_space.shape[0]))
 
 
-@torch.no_grad()
 def imagine_episode(model, suite: str, episode_id: int, split: str = "test", instructions: str = "fixed",
                     **env_config) -> dict:
     """Fly ``model`` (an SB3 model with a :class:`WorldVLNPolicy`) on one episode, deterministically.
@@ -38,6 +37,13 @@ def imagine_episode(model, suite: str, episode_id: int, split: str = "test", ins
     :return: ``real`` and ``imagined`` (n_segments, K, H, W, 3) uint8, ``mse`` (n_segments,) float,
         ``instruction`` (text), ``success`` (bool) and ``metrics``.
     """
+    import torch  # here, so that `sb3-worldvln imagine --help` stays light
+
+    with torch.no_grad():
+        return _fly(model, suite, episode_id, split, instructions, **env_config)
+
+
+def _fly(model, suite: str, episode_id: int, split: str, instructions: str, **env_config) -> dict:
     suite = SUITE_ALIASES[suite]
     config = EnvConfig.from_kwargs(suite=suite, **{**env_config_for(model), **env_config})
     core = SimulatorCore(config, 1, split=split, instructions=instructions)
@@ -118,14 +124,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from stable_baselines3 import PPO
-
-    from sb3_worldvln import GRPO
-
-    try:
-        model = PPO.load(args.model, device="cpu")
-    except (KeyError, ValueError, TypeError):  # a GRPO zip (it also saves the reference policy)
-        model = GRPO.load(args.model, device="cpu")
+    model = _load_checked(args)
     result = imagine_episode(model, args.suite, args.episode_id, args.split, args.instructions)
     stem = f"imagine_{SUITE_ALIASES[args.suite]}_{args.split}_{args.episode_id}"
     paths = write_probe(result, args.out, stem, args.scale)
@@ -135,3 +134,30 @@ def run(args: argparse.Namespace) -> int:
     for ext, path in paths.items():
         print(f"{ext}: {path}")
     return 0
+
+
+def _load_checked(args: argparse.Namespace):
+    """The model of ``--model``, after checking the cheap arguments first.
+
+    :raises UsageError: naming the bad value and what is valid.
+    """
+    from sb3_worldvln.checkpoints import load_model
+    from sb3_worldvln.envs.tasks import make_episode
+
+    try:
+        make_episode(SUITE_ALIASES[args.suite], args.split, args.episode_id)
+    except ValueError as err:
+        raise UsageError(f"--episode-id {args.episode_id}: {err}") from None
+    if args.scale < 1:
+        raise UsageError(f"--scale {args.scale} must be >= 1")
+    if not os.path.isfile(args.model):
+        raise UsageError(f"--model {args.model!r}: no such file; imagine needs a model zip with a WorldVLNPolicy "
+                         "(the baselines have no world model to imagine with)")
+    try:
+        model = load_model(args.model)
+    except ValueError as err:
+        raise UsageError(str(err)) from None
+    if not callable(getattr(model.policy, "sample_segment", None)):
+        raise UsageError(f"--model {args.model!r} holds a {type(model.policy).__name__}; imagine needs a "
+                         "WorldVLNPolicy (its world model predicts the latents it decodes)")
+    return model

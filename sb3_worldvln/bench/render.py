@@ -20,9 +20,29 @@ COLUMNS = ("resolution", "batch", "backend", "primitives", "frames_per_s", "refe
            "speedup")
 
 
+def resolution_list(text: str) -> list[tuple[int, int]]:
+    """``"64x64,96x48"`` -> [(64, 64), (96, 48)] (H, W); argparse's error names the bad entry."""
+    resolutions = []
+    for entry in text.split(","):
+        parts = entry.lower().split("x")
+        if len(parts) != 2 or not all(p.strip().isdigit() and int(p) > 0 for p in parts):
+            raise argparse.ArgumentTypeError(f"{entry!r} is not HxW with positive integers (e.g. 64x64,96x96)")
+        resolutions.append((int(parts[0]), int(parts[1])))
+    return resolutions
+
+
+def batch_list(text: str) -> list[int]:
+    """``"1,16,64"`` -> [1, 16, 64]; argparse's error names the bad entry."""
+    if not all(entry.strip().isdigit() and int(entry) > 0 for entry in text.split(",")):
+        raise argparse.ArgumentTypeError(f"{text!r} is not comma-separated positive integers (e.g. 1,16,64)")
+    return [int(entry) for entry in text.split(",")]
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--resolutions", default="64x64,96x96", help="comma-separated HxW (%(default)s)")
-    parser.add_argument("--batches", default="1,16,64", help="comma-separated batch sizes (%(default)s)")
+    parser.add_argument("--resolutions", type=resolution_list, default="64x64,96x96",
+                        help="comma-separated HxW (%(default)s)")
+    parser.add_argument("--batches", type=batch_list, default="1,16,64",
+                        help="comma-separated batch sizes (%(default)s)")
     parser.add_argument("--backend", default="numba", choices=("numba", "cuda"), help="renderer under test")
     parser.add_argument("--seed", type=int, default=0, help="scene and pose seed (%(default)s)")
     parser.add_argument("--min-time", type=float, default=0.3, help="seconds per timed repeat (%(default)s)")
@@ -52,8 +72,7 @@ def run(args: argparse.Namespace) -> int:
 
     from sb3_worldvln.envs.render import Renderer, numba_threads
 
-    resolutions = [tuple(int(v) for v in r.lower().split("x")) for r in args.resolutions.split(",")]
-    batches = [int(b) for b in args.batches.split(",")]
+    resolutions, batches = args.resolutions, args.batches
     scene, scene_name = benchmark_scene(args.seed)
     poses = benchmark_poses(scene, max(batches), args.seed + 1)
     records = []
