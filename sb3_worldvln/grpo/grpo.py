@@ -4,7 +4,10 @@ from __future__ import annotations
 
 import copy
 import importlib
+import io
+import pathlib
 import warnings
+import zipfile
 from collections import defaultdict
 from typing import Any, ClassVar, TypeVar
 
@@ -14,10 +17,10 @@ from gymnasium import spaces
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.on_policy_algorithm import OnPolicyAlgorithm
 from stable_baselines3.common.policies import ActorCriticPolicy, BasePolicy, MultiInputActorCriticPolicy
-from stable_baselines3.common.save_util import load_from_zip_file
+from stable_baselines3.common.save_util import load_from_zip_file, open_path
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
-from stable_baselines3.common.utils import FloatSchedule, obs_as_tensor
-from stable_baselines3.common.vec_env import VecEnv
+from stable_baselines3.common.utils import FloatSchedule, check_for_correct_spaces, obs_as_tensor
+from stable_baselines3.common.vec_env import VecEnv, VecNormalize, unwrap_vec_wrapper
 
 from sb3_worldvln.grpo.advantages import ADVANTAGE_MODES
 from sb3_worldvln.grpo.buffer import GroupRolloutBuffer, GroupRolloutSamples, TensorObs
@@ -59,7 +62,8 @@ class GRPO(OnPolicyAlgorithm):
     loss, gets no gradient and stays as initialised.
 
     The reference policy is a frozen copy of the policy as built; ``set_parameters`` from a checkpoint
-    without one (PPO, stage 1) copies the loaded policy into it, ``save``/``load`` keep it.
+    without one (PPO, stage 1) copies the loaded policy into it, ``save``/``load`` keep it, and
+    ``GRPO.load`` of such a checkpoint starts a new GRPO run from it (see :meth:`load`).
     ``num_timesteps`` counts every step of every sub-env, masked steps included (they cost
     simulation; ``rollout/masked_fraction`` says how many).
 
@@ -248,10 +252,14 @@ class GRPO(OnPolicyAlgorithm):
         self._setup_lr_schedule()
         self.set_random_seed(self.seed)
         if self.n_envs % self.group_size != 0:
+            k = -(-self.n_envs // self.group_size)
             raise ValueError(
                 f"n_envs={self.n_envs} is not a multiple of group_size={self.group_size}: every group needs "
-                f"{self.group_size} sub-envs (use n_envs = k * {self.group_size})"
+                f"{self.group_size} sub-envs, and a gym.Env or an env id is one; pass a VecEnv of k * "
+                f"{self.group_size} sub-envs, e.g. sb3_worldvln.make_vec_env(env_id, n_envs={k * self.group_size})"
             )
+        if self.env is not None:
+            _check_normalization(self.env)
         self.rollout_buffer = GroupRolloutBuffer(
             self.n_steps, self.n_rounds, self.observation_space, self.action_space,  # type: ignore[arg-type]
             self.n_envs, self.group_size, device=self.device,
@@ -305,7 +313,48 @@ class GRPO(OnPolicyAlgorithm):
 
     def set_env(self, env: GymEnv, force_reset: bool = True) -> None:
         super().set_env(env, force_reset=force_reset)
+        _check_normalization(self.env)
         self._exact = self._detect_exact_reset()
+
+    @classmethod
+    def load(  # type: ignore[override]
+        cls: type[SelfGRPO],
+        path: str | pathlib.Path | io.BufferedIOBase,
+        env: GymEnv | None = None,
+        device: th.device | str = "auto",
+        custom_objects: dict[str, Any] | None = None,
+        print_system_info: bool = False,
+        force_reset: bool = True,
+        **kwargs: Any,
+    ) -> SelfGRPO:
+        """Load a GRPO zip (as ``BaseAlgorithm.load``), or start GRPO from another algorithm's zip.
+
+        A zip without GRPO's reference policy (a stage-1 SFT or PPO checkpoint) starts a new run: GRPO is
+        built with the zip's policy class and ``policy_kwargs`` (so the architecture matches), GRPO's
+        defaults or ``kwargs`` for everything else (not the other algorithm's ``n_steps``, ``batch_size``
+        ...), on ``env``, which is then required; the zip's parameters are loaded as
+        ``set_parameters(path, exact_match=False)`` does, so the loaded policy is also the reference.
+        ``num_timesteps`` starts at 0. The same as building GRPO and loading the checkpoint with
+        :class:`~sb3_worldvln.grpo.InitFromCheckpoint`, in one call.
+        """
+        if _saved_by_grpo(path):
+            return super().load(path, env, device, custom_objects, print_system_info, force_reset, **kwargs)
+        data, params, _ = load_from_zip_file(
+            path, device=device, custom_objects=custom_objects, print_system_info=print_system_info
+        )
+        if data is None or params is None or "policy" not in params:
+            raise ValueError(f"{path!r} holds no policy to start GRPO from (saved by an SB3 model.save?)")
+        if env is None:
+            raise ValueError(
+                f"{path!r} has no GRPO reference policy (a stage-1 SFT or PPO zip): GRPO.load starts a new GRPO "
+                "run from its policy and needs env=, a VecEnv of k * group_size sub-envs, e.g. "
+                "sb3_worldvln.make_vec_env(env_id, n_envs=16); to only predict, load it with PPO.load"
+            )
+        policy_kwargs = {k: v for k, v in data.get("policy_kwargs", {}).items() if k != "device"}
+        model = cls(data["policy_class"], env, device=device, **{"policy_kwargs": policy_kwargs, **kwargs})
+        check_for_correct_spaces(model.env, data["observation_space"], data["action_space"])  # type: ignore[arg-type]
+        model.set_parameters(params, exact_match=False, device=device)
+        return model
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         return ["policy", "policy.optimizer", "ref_policy"], []
@@ -589,6 +638,42 @@ def _goal_distances(infos: list[dict[str, Any]], dones: np.ndarray) -> tuple[np.
         if value is not None:
             distance[n], present[n] = float(value), True
     return distance, present
+
+
+def _saved_by_grpo(path: str | pathlib.Path | io.BufferedIOBase) -> bool:
+    """Whether an SB3 zip holds GRPO's reference policy (``ref_policy.pth``); True for what is not a
+    readable zip, so that ``BaseAlgorithm.load`` gives its own error."""
+    file = open_path(path, "r", verbose=0, suffix="zip")
+    position = file.tell()
+    try:
+        with zipfile.ZipFile(file) as archive:
+            return "ref_policy.pth" in archive.namelist()
+    except zipfile.BadZipFile:
+        return True
+    finally:
+        if isinstance(path, io.BufferedIOBase):
+            file.seek(position)
+        else:
+            file.close()
+
+
+def _check_normalization(env: VecEnv) -> None:
+    """Refuse a ``VecNormalize`` that normalises integer-valued observation keys (image pixels, token ids):
+    policies read them as they are (the WorldVLN policy embeds instruction ids and scales frames itself).
+
+    :raises ValueError: naming the keys and the ``norm_obs_keys`` that keeps them raw.
+    """
+    normalize = unwrap_vec_wrapper(env, VecNormalize)
+    if normalize is None or not normalize.norm_obs or not isinstance(env.observation_space, spaces.Dict):
+        return
+    space = env.observation_space.spaces
+    raw = [key for key in normalize.norm_obs_keys or () if np.issubdtype(space[key].dtype, np.integer)]
+    if raw:
+        keep = [key for key, sub in space.items() if not np.issubdtype(sub.dtype, np.integer)]
+        raise ValueError(
+            f"VecNormalize normalises the observation keys {raw}, which hold integers (image pixels, token ids) "
+            f"the policy must read unchanged; normalise only the others: VecNormalize(venv, norm_obs_keys={keep})"
+        )
 
 
 def _check_int(name: str, value: int, low: int) -> None:
