@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import torch
 from stable_baselines3.common.distributions import Distribution
 from torch import nn
@@ -86,6 +88,11 @@ class BinnedCategoricalDistribution(Distribution):
     def entropy(self) -> torch.Tensor:
         logits = self._check()
         return -(logits.exp() * logits).sum((-1, -2))
+
+    def uniformity(self) -> torch.Tensor:
+        """(B,) entropy as a share of the uniform distribution's (``action_dim * log(n_bins)``): 1 for
+        an untrained head, near 0 for a confident one."""
+        return self.entropy() / (self.action_dim * math.log(self.n_bins))
 
     def sample(self) -> torch.Tensor:
         logits = self._check()

@@ -21,6 +21,7 @@ Log-probabilities are sums over all K x A action values (and over all latent tok
 from __future__ import annotations
 
 import copy
+import warnings
 from dataclasses import dataclass
 from typing import Any
 
@@ -33,10 +34,20 @@ from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
 from torch import nn
 
 from sb3_worldvln.distributions import BinnedCategoricalDistribution, check_deterministic_mode
+from sb3_worldvln.envs.config import InterfaceConfig
+from sb3_worldvln.envs.spaces import ACTION_DIM
 from sb3_worldvln.features import ObservationContext, WorldVLNExtractor, config_for_spaces
 from sb3_worldvln.model.action_decoder import ActionDecoder
 from sb3_worldvln.model.config import with_fields_added_later
 from sb3_worldvln.model.world_model import ClipPrediction
+
+# The drone envs' default stop rule in action units: a segment whose every waypoint moves less than 3 cm
+# (0.06 of step_m = 0.5 m) and 1 degree (0.067 of step_yaw_deg = 15) ends the episode.
+STOP_ACTION = min(InterfaceConfig.stop_translation_m / InterfaceConfig.step_m,
+                  InterfaceConfig.stop_yaw_deg / InterfaceConfig.step_yaw_deg)
+# A binned action head whose entropy is above this share of the uniform distribution's is untrained.
+UNTRAINED_UNIFORMITY = 0.9
+NORMALIZED_OBS_FIX = "VecNormalize(venv, norm_obs_keys=['state'])"
 
 
 @dataclass
@@ -140,6 +151,8 @@ class WorldVLNPolicy(ActorCriticPolicy):
         self.latent_sampling = latent_sampling
         self.deterministic_mode = deterministic_mode
         self.freeze_tokenizer = freeze_tokenizer
+        # The first deterministic segment is checked for an untrained stop (only drone actions have a stop rule).
+        self._stop_checked = action_space.shape[-1] != ACTION_DIM
         super().__init__(
             observation_space,
             action_space,
@@ -224,6 +237,7 @@ class WorldVLNPolicy(ActorCriticPolicy):
     def encode_observation(self, obs: PyTorchObs) -> ObservationContext:
         """World-model context of a batch of observations (as SB3 passes them: float tensors)."""
         obs = preprocess_obs(obs, self.observation_space, normalize_images=False)
+        check_unnormalized(obs)  # type: ignore[arg-type]
         return self.extractor.context(obs)  # type: ignore[arg-type]
 
     def _latent_mode(self, deterministic: bool) -> str:
@@ -267,6 +281,9 @@ class WorldVLNPolicy(ActorCriticPolicy):
         pred = self._next_clip(ctx, self._latent_mode(deterministic))
         dist = self._action_distribution(ctx, pred)
         flat_actions = dist.get_actions(deterministic=deterministic)
+        if deterministic and not self._stop_checked:
+            self._stop_checked = True
+            warn_if_untrained_stop(dist, flat_actions)
         action_log_prob = dist.log_prob(flat_actions)
         latent_log_prob = pred.log_prob if self.latent_sampling else torch.zeros_like(action_log_prob)
         return SegmentSample(
@@ -366,3 +383,40 @@ class WorldVLNPolicy(ActorCriticPolicy):
 
     def _predict(self, observation: PyTorchObs, deterministic: bool = False) -> torch.Tensor:
         return self.sample_segment(observation, deterministic).actions
+
+
+def check_unnormalized(obs: dict[str, torch.Tensor]) -> None:
+    """Refuse observations whose frames or instruction ids were normalised (VecNormalize's default
+    normalises every key): the policy scales frames itself and embeds the ids as they are. GRPO refuses
+    such a VecNormalize when it is built; PPO's first rollout step gets here.
+
+    :param obs: ``frames`` (B, T, H, W, 3) pixels in [0, 255] and ``instruction`` (B, L) integer ids, as floats.
+    :raises ValueError: naming VecNormalize and the ``norm_obs_keys`` to use.
+    """
+    ids, frames = obs["instruction"], obs["frames"]
+    if not torch.equal(ids, ids.round()) or bool((frames < 0).any()):
+        raise ValueError(f"the observation's frames or instruction ids are not raw pixels and integer ids "
+                         f"(VecNormalize normalises every key by default); WorldVLNPolicy reads both unchanged: "
+                         f"normalise only the state, {NORMALIZED_OBS_FIX}")
+
+
+def warn_if_untrained_stop(dist: Distribution, actions: torch.Tensor) -> None:
+    """Warn when deterministic segments are stops only because the binned action head is untrained.
+
+    An untrained head's bins are near uniform, so its expected bin centre is about 0: under the drone
+    envs' stop rule, and every deterministic episode would end after its first segment.
+
+    :param actions: (B, K * A) the deterministic actions of ``dist``.
+    """
+    if not isinstance(dist, BinnedCategoricalDistribution):
+        return
+    largest = float(actions.abs().max())
+    if largest < STOP_ACTION and float(dist.uniformity().min()) > UNTRAINED_UNIFORMITY:
+        warnings.warn(
+            f"WorldVLNPolicy's action head is untrained (near-uniform bins), so its deterministic action is "
+            f"about 0 (largest |value| {largest:.3f} < {STOP_ACTION:.3f}), which the drone envs' stop rule "
+            "(< 3 cm and < 1 deg per waypoint) reads as a stop: every deterministic episode (evaluate_policy, "
+            "EvalCallback, zoo enjoy, sb3-worldvln eval) ends after one segment. Train it first (stage 1: "
+            "sb3-worldvln sft) or evaluate with deterministic=False",
+            UserWarning, stacklevel=3,
+        )
