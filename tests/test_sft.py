@@ -1,7 +1,10 @@
 import json
 import os
+import re
 import subprocess
 import sys
+import time
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -368,14 +371,52 @@ def test_tokenizer_from_refuses_a_tokenizer_built_otherwise(demos, tmp_path):
         assert not (tmp_path / "refused").exists()
 
 
-def test_main_phase_warns_when_the_token_cache_ate_its_budget(demos, tmp_path):
-    trainer = Trainer(DemoData(demos), tmp_path, _config(max_steps={}), progress=False)
-    budget = trainer.config.phase_seconds("main")
-    trainer.state["phase_stats"]["cache"] = {"steps": 0, "seconds": budget + 5}
+def _start_main(trainer, cache_seconds: float) -> None:
+    """The trainer at the start of its main phase, the token cache having taken ``cache_seconds``."""
+    trainer.state["phase_stats"]["cache"] = {"steps": 0, "seconds": cache_seconds}
     trainer.state.update(phase="main", step=0, elapsed=0.0)
-    with pytest.warns(RuntimeWarning, match=rf"caching the tokens took {budget + 5:.0f} s of its {budget:.0f} s"):
-        trainer._loop("main", lambda: pytest.fail("no main step fits the budget"), 8)
+    trainer.writer = SimpleNamespace(add_scalar=lambda *args: None)
+    trainer._last_checkpoint = time.perf_counter()
+
+
+def _counting_step(seconds: float = 0.0):
+    def step():
+        time.sleep(seconds)
+        return {"loss": 1.0}
+    return step
+
+
+def test_main_phase_runs_its_floor_when_the_token_cache_ate_its_budget(demos, tmp_path, capsys):
+    trainer = Trainer(DemoData(demos), tmp_path, _config(max_steps={}, min_main_steps=3), progress=False)
+    budget = trainer.config.phase_seconds("main")
+    _start_main(trainer, budget + 5)
+    trainer._loop("main", _counting_step(), 8)
+    assert trainer.state["step"] == 3  # the floor: the saved policy has trained
+    line, = capsys.readouterr().out.splitlines()
+    assert line.startswith(f"[sft] main phase: 0 s of its planned {budget:.0f} s left after caching the tokens "
+                           f"({budget + 5:.0f} s): this machine is too slow for the planned 30-minute budget")
+    assert "runs its floor of 3 steps" in line
+    trainer.state.update(step=0, elapsed=0.0)
+    trainer.config.min_main_steps = 0  # the clock alone: no time, no step
+    trainer._loop("main", lambda: pytest.fail("no main step fits the budget"), 8)
     assert trainer.state["step"] == 0
+
+
+def test_main_phase_prints_its_step_estimate_and_overrun(demos, tmp_path, capsys):
+    trainer = Trainer(DemoData(demos), tmp_path, _config(max_steps=dict(main=4)), progress=False)
+    _start_main(trainer, 1.0)
+    trainer._loop("main", _counting_step(), 8)
+    line, = capsys.readouterr().out.splitlines()
+    assert trainer.state["step"] == 4 and "steps at" in line and "too slow" not in line
+    planned = trainer.config.phase_seconds("main")
+    _start_main(trainer, planned - 0.02)  # 20 ms left
+    trainer.config.min_main_steps = 5
+    trainer.config.max_steps = {}
+    trainer._loop("main", _counting_step(0.01), 8)
+    assert trainer.state["step"] == 5
+    line, = capsys.readouterr().out.splitlines()
+    assert re.search(r"about [0-2] steps at 0\.0\d s/step: this machine is too slow .* "
+                     r"floor of 5 steps, about \d+ s over", line)
 
 
 def test_checkpoint_resume_continues_the_step_count(demos, tmp_path):

@@ -37,7 +37,6 @@ import math
 import os
 import resource
 import time
-import warnings
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
@@ -54,6 +53,7 @@ from sb3_worldvln.model.world_model import token_loss
 from sb3_worldvln.sft.data import GOAL_VALUES, DemoData, TokenCache, demo_goals
 
 PHASES = ("tokenizer", "cache", "teacher", "align", "main")
+PLAN_AFTER_STEPS = 3  # main steps timed before the plan's step estimate (the first ones warm up)
 DECODER_LATENTS = ("gt", "predicted", "both")
 LR_SCHEDULES = ("constant", "cosine")
 CHECKPOINT = "checkpoint.pt"
@@ -70,6 +70,10 @@ class SFTConfig:
     :param minutes: total wall-clock budget of all phases, minutes (evaluation time excluded).
     :param tokenizer_share, teacher_share, align_share: shares of ``minutes`` for those phases; the
         main phase gets the rest, less the time the cache phase took (it always runs to completion).
+    :param min_main_steps: the main phase's floor: it takes at least this many steps (or its
+        ``max_steps``, if lower) even past its time budget, so a machine too slow for ``minutes`` (a
+        loaded one once spent a demo's whole 151-second main budget caching tokens) still saves a
+        trained policy, and says by how much it overruns. 0: the clock alone decides.
     :param teacher: run the teacher and alignment phases (default: at equal wall time the aligned,
         teacher-initialised decoder was the only variant whose action loss left the marginal plateau).
     :param max_steps: optional step limit per phase name (tests; a phase stops at whichever comes first).
@@ -133,6 +137,7 @@ class SFTConfig:
     tokenizer_share: float = 0.25
     teacher_share: float = 0.08
     align_share: float = 0.04
+    min_main_steps: int = 100
     teacher: bool = True
     max_steps: dict = field(default_factory=dict)
     batch_size: int = 32
@@ -181,6 +186,8 @@ class SFTConfig:
         for name in ("batch_size", "tokenizer_batch_size", "log_every", "average_every"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name}={getattr(self, name)} must be >= 1")
+        if self.min_main_steps < 0:
+            raise ValueError(f"min_main_steps={self.min_main_steps} must be >= 0")
         for name in ("lr", "tokenizer_lr", "grad_clip", "checkpoint_minutes"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name}={getattr(self, name)} must be > 0")
@@ -381,22 +388,25 @@ class Trainer:
         from tqdm.auto import tqdm
 
         budget = self.config.phase_seconds(phase)
-        if phase == "main":
-            cache_seconds = self.state["phase_stats"].get("cache", {}).get("seconds", 0.0)
-            if budget <= cache_seconds and self.state["step"] == 0:
-                # A loaded machine can spend the whole budget encoding the demonstrations; say so
-                # rather than save an untrained policy as if it were the run's result.
-                warnings.warn(f"the main phase gets no time: caching the tokens took {cache_seconds:.0f} s "
-                              f"of its {budget:.0f} s budget, so the saved policy is untrained; pass a "
-                              "larger minutes (or run on a less loaded machine)", RuntimeWarning, stacklevel=2)
-            budget -= cache_seconds
         max_steps = self.config.max_steps.get(phase)
-        if budget <= 0 or max_steps == 0:
+        floor, plan_at = 0, None
+        if phase == "main":
+            # A loaded machine can spend the main phase's whole budget encoding the demonstrations: the
+            # floor of steps still trains the policy, and the plan below says what the clock allows.
+            floor = self.config.min_main_steps if max_steps is None else min(self.config.min_main_steps, max_steps)
+            cache_seconds = self.state["phase_stats"].get("cache", {}).get("seconds", 0.0)
+            planned, budget = budget, budget - cache_seconds
+            if self.state["step"] == 0 and budget <= 0 and floor > 0:
+                self._plan_line(planned, cache_seconds, floor)
+            elif self.state["step"] == 0:
+                plan_at = PLAN_AFTER_STEPS
+        if (budget <= 0 and self.state["step"] >= floor) or max_steps == 0:
             return
         bar = tqdm(desc=phase, unit="step", initial=self.state["step"], total=max_steps, disable=not self.progress)
-        while self.state["elapsed"] < budget and (max_steps is None or self.state["step"] < max_steps):
+        while ((self.state["elapsed"] < budget or self.state["step"] < floor)
+               and (max_steps is None or self.state["step"] < max_steps)):
             if phase == "main":
-                progress = self.state["elapsed"] / budget
+                progress = self.state["elapsed"] / budget if budget > 0 else 1.0
                 if max_steps:
                     progress = max(progress, self.state["step"] / max_steps)
                 for group in self._optimizer("main").param_groups:
@@ -420,11 +430,30 @@ class Trainer:
                                        self.state["total_steps"])
                 bar.set_postfix({k: f"{v:.3f}" for k, v in scalars.items()})
             bar.update(1)
+            if self.state["step"] == plan_at:
+                self._plan_line(planned, cache_seconds, floor, self.state["elapsed"] / plan_at)
             if on_step is not None:
                 on_step()
             if time.perf_counter() - self._last_checkpoint > self.config.checkpoint_minutes * 60:
                 self.save_checkpoint()
         bar.close()
+
+    def _plan_line(self, planned: float, cache_seconds: float, floor: int,
+                   seconds_per_step: float | None = None) -> None:
+        """Print the main phase's plan: seconds left after the token cache and the steps they buy at the
+        measured ``seconds_per_step`` (None: no time is left), or, when that is below the floor, that
+        this machine is too slow for the planned budget and by how much the floor overruns it."""
+        left = planned - cache_seconds
+        line = (f"[sft] main phase: {max(left, 0):.0f} s of its planned {planned:.0f} s left after caching the "
+                f"tokens ({cache_seconds:.0f} s)")
+        steps = 0 if seconds_per_step is None else int(left / seconds_per_step)
+        if seconds_per_step is not None:
+            line += f", about {steps} steps at {seconds_per_step:.2f} s/step"
+        if steps < floor:
+            overrun = "" if seconds_per_step is None else f", about {(floor - steps) * seconds_per_step:.0f} s over"
+            line += (f": this machine is too slow for the planned {self.config.minutes:g}-minute budget; the main "
+                     f"phase runs its floor of {floor} steps{overrun} (pass more minutes for the planned run)")
+        print(line, flush=True)
 
     def _step(self, phase: str, loss: torch.Tensor, params) -> None:
         opt = self._optimizer(phase)
