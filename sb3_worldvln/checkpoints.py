@@ -5,21 +5,26 @@ from __future__ import annotations
 import os
 import zipfile
 
+from sb3_worldvln.errors import UsageError
+
 
 def load_model(path: str, device: str = "cpu"):
     """Load an SB3 zip saved by GRPO or PPO (a stage-1 SFT checkpoint is a PPO zip).
 
     GRPO zips hold a ``ref_policy`` and are tried with ``GRPO.load`` first; everything else with
-    ``PPO.load`` first. :raises ValueError: naming why each algorithm could not read it (one line).
+    ``PPO.load`` first.
+
+    :raises UsageError: (a ValueError) for a missing file, a file that is not a zip, or a zip neither
+        algorithm reads (naming why each could not), in one line: ``path`` is what a user gave.
     """
     from stable_baselines3 import PPO
 
     from sb3_worldvln.grpo import GRPO
 
     if not os.path.isfile(path):
-        raise FileNotFoundError(f"--model {path!r}: no such file (or a baseline: oracle, hover, random)")
+        raise UsageError(f"--model {path!r}: no such file (or a baseline: oracle, hover, random)")
     if not zipfile.is_zipfile(path):
-        raise ValueError(f"--model {path!r} is not an SB3 zip (saved by model.save)")
+        raise UsageError(f"--model {path!r} is not an SB3 zip (saved by model.save)")
     with zipfile.ZipFile(path) as archive:
         names = set(archive.namelist())
     candidates = (GRPO, PPO) if "ref_policy.pth" in names else (PPO, GRPO)
@@ -29,4 +34,4 @@ def load_model(path: str, device: str = "cpu"):
             return algo.load(path, device=device)
         except Exception as err:  # noqa: BLE001 - any failure means "not this algorithm"; all are reported
             errors.append(f"{algo.__name__}.load: {type(err).__name__}: {err}")
-    raise ValueError(f"--model {path!r} could not be loaded as GRPO or PPO: " + "; ".join(errors))
+    raise UsageError(f"--model {path!r} could not be loaded as GRPO or PPO: " + "; ".join(errors))

@@ -153,10 +153,7 @@ def _load_checked(args: argparse.Namespace):
     if not os.path.isfile(args.model):
         raise UsageError(f"--model {args.model!r}: no such file; imagine needs a model zip with a WorldVLNPolicy "
                          "(the baselines have no world model to imagine with)")
-    try:
-        model = load_model(args.model)
-    except ValueError as err:
-        raise UsageError(str(err)) from None
+    model = load_model(args.model)
     if not callable(getattr(model.policy, "sample_segment", None)):
         raise UsageError(f"--model {args.model!r} holds a {type(model.policy).__name__}; imagine needs a "
                          "WorldVLNPolicy (its world model predicts the latents it decodes)")

@@ -99,3 +99,12 @@ def test_only_usage_errors_are_caught_a_bug_keeps_its_traceback(monkeypatch, cap
     monkeypatch.setattr(command, "run", bug)
     with pytest.raises(ValueError, match="a bug"):
         main(argv)
+
+
+def test_a_missing_or_corrupt_model_zip_is_one_line_for_every_command(tmp_path, capsys):
+    (tmp_path / "junk.zip").write_bytes(b"not a zip")
+    line = _error_line(["average", str(tmp_path / "missing.zip"), str(tmp_path / "junk.zip"), "--out",
+                        str(tmp_path / "out.zip")], capsys)
+    assert line.startswith("sb3-worldvln average: error: --model") and "missing.zip': no such file" in line
+    line = _error_line(["eval", "--model", str(tmp_path / "junk.zip")], capsys)
+    assert "is not an SB3 zip" in line
