@@ -17,14 +17,6 @@ from sb3_worldvln.policy import STOP_ACTION, WorldVLNPolicy, warn_if_untrained_s
 SIM = dict(height=32, width=32, context_frames=4, segment_len=4, max_segments=3)
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
 @pytest.fixture(scope="module")
 def venv():
     return make_vec_env("worldvln/UAVFlow-v0", n_envs=2, seed=0, env_kwargs=SIM)
