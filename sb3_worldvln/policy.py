@@ -153,6 +153,7 @@ class WorldVLNPolicy(ActorCriticPolicy):
         self.freeze_tokenizer = freeze_tokenizer
         # The first deterministic segment is checked for an untrained stop (only drone actions have a stop rule).
         self._stop_checked = action_space.shape[-1] != ACTION_DIM
+        self._obs_checked = False  # the first observations are checked for normalised frames or ids
         super().__init__(
             observation_space,
             action_space,
@@ -237,7 +238,9 @@ class WorldVLNPolicy(ActorCriticPolicy):
     def encode_observation(self, obs: PyTorchObs) -> ObservationContext:
         """World-model context of a batch of observations (as SB3 passes them: float tensors)."""
         obs = preprocess_obs(obs, self.observation_space, normalize_images=False)
-        check_unnormalized(obs)  # type: ignore[arg-type]
+        if not self._obs_checked:  # once: the first batch shows a VecNormalize, and every batch would cost a pass
+            check_unnormalized(obs)  # type: ignore[arg-type]
+            self._obs_checked = True
         return self.extractor.context(obs)  # type: ignore[arg-type]
 
     def _latent_mode(self, deterministic: bool) -> str:
@@ -388,7 +391,8 @@ class WorldVLNPolicy(ActorCriticPolicy):
 def check_unnormalized(obs: dict[str, torch.Tensor]) -> None:
     """Refuse observations whose frames or instruction ids were normalised (VecNormalize's default
     normalises every key): the policy scales frames itself and embeds the ids as they are. GRPO refuses
-    such a VecNormalize when it is built; PPO's first rollout step gets here.
+    such a VecNormalize when it is built; with PPO the policy's first observations get here (the
+    first rollout step).
 
     :param obs: ``frames`` (B, T, H, W, 3) pixels in [0, 255] and ``instruction`` (B, L) integer ids, as floats.
     :raises ValueError: naming VecNormalize and the ``norm_obs_keys`` to use.
