@@ -24,7 +24,8 @@ import numpy as np
 from gymnasium import spaces
 
 from sb3_worldvln.envs.checks import check_action_values, check_reset_options
-from sb3_worldvln.envs.text import tokenize
+from sb3_worldvln.envs.spaces import instruction_space
+from sb3_worldvln.envs.text import get_tokenizer
 
 HIGHWAY_IDS: dict[str, str] = {
     "worldvln/HighwayInstruct-v0": "sb3_worldvln.envs.highway:HighwayInstructEnv",
@@ -56,6 +57,7 @@ class DrivingConfig:
     :param context_frames: recent frames kept after the first one (>= 1).
     :param instruction_len: L, token ids per instruction (>= 1).
     :param vocab_size: size of the hashed vocabulary (see :func:`~sb3_worldvln.envs.text.tokenize`).
+    :param tokenizer: instruction tokenizer, ``"hashed"`` or ``"glove"`` (:mod:`sb3_worldvln.envs.text`).
     :param max_segments: segments before the episode is truncated (>= 1).
     :param policy_frequency: waypoints per second (Hz, > 0).
     :param simulation_frequency: highway-env integration steps per second (Hz), a multiple of
@@ -75,6 +77,7 @@ class DrivingConfig:
     context_frames: int = 8
     instruction_len: int = 48
     vocab_size: int = 4096
+    tokenizer: str = "hashed"
     max_segments: int = 10
     policy_frequency: float = 5.0
     simulation_frequency: float = 10.0
@@ -91,6 +94,7 @@ class DrivingConfig:
             value = getattr(self, name)
             if not isinstance(value, (int, np.integer)) or value < low:
                 raise ValueError(f"{name}={value!r} must be an integer >= {low}")
+        self.text_tokenizer = get_tokenizer(self.tokenizer, self.vocab_size)  # validates both
         if self.policy_frequency <= 0:
             raise ValueError(f"policy_frequency={self.policy_frequency!r} must be > 0 Hz")
         ratio = self.simulation_frequency / self.policy_frequency
@@ -171,7 +175,7 @@ class _DrivingEnv(gym.Env):
         cfg = self.config
         self.observation_space = spaces.Dict({
             "frames": spaces.Box(0, 255, (cfg.num_frames, cfg.height, cfg.width, 3), np.uint8),
-            "instruction": spaces.Box(0, cfg.vocab_size - 1, (cfg.instruction_len,), np.int64),
+            "instruction": instruction_space(cfg),
             # Scaled positions and speeds stay within a few units; finite bounds keep checkers quiet.
             "state": spaces.Box(-1e4, 1e4, (STATE_DIM,), np.float32),
         })
@@ -269,7 +273,7 @@ class _DrivingEnv(gym.Env):
         self.segment = 0
         self.time_s = 0.0
         self.crashed = self.offroad = False
-        self.token_ids = tokenize(self.instruction_text, self.config.instruction_len, self.config.vocab_size)
+        self.token_ids = self.config.text_tokenizer.encode(self.instruction_text, self.config.instruction_len)
         first = self._render_inner()
         self.first_frame = first
         self.recent = deque([first] * self.config.context_frames, maxlen=self.config.context_frames)

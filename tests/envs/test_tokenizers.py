@@ -63,3 +63,14 @@ def test_glove_env_passes_the_checkers_and_emits_vocabulary_ids():
     glove = text.get_tokenizer("glove")
     assert obs["instruction"].tolist() == glove.encode(info["instruction_text"], 48).tolist()
     assert obs["instruction"].max() >= text.NUM_RESERVED and text.UNK_ID not in obs["instruction"]
+
+
+def test_highway_envs_take_the_tokenizer_too():
+    env = gym.make("worldvln/HighwayInstruct-v0", height=32, width=32, context_frames=4, segment_len=4,
+                   tokenizer="glove")
+    assert env.observation_space["instruction"].tokenizer == "glove-v1"
+    obs, info = env.reset(seed=0)
+    glove = text.get_tokenizer("glove")
+    assert obs["instruction"].tolist() == glove.encode(env.unwrapped.instruction_text, 48).tolist()
+    with pytest.raises(ValueError, match="tokenizer='bert'"):
+        gym.make("worldvln/HighwayInstruct-v0", tokenizer="bert")
