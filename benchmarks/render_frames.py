@@ -4,7 +4,7 @@
 
 Rows: outdoor scenes (seeds seed, seed + 1) then indoor ones; columns: poses spread around the
 scene's open area at several headings. A quick look shows the camera convention, shading, fog and
-the scene kinds; the README's frame picture comes from here.
+the scene kinds; docs/envs.md's frame picture comes from here.
 """
 
 from __future__ import annotations

@@ -3,7 +3,7 @@
 The uniform mean of the policy weights of several snapshots of one training run (stochastic weight
 averaging after the fact, Izmailov et al. 2018). Stage 1's test SR swings by several points between
 snapshots minutes apart; their average sits between them in weight space and scored at or above every
-one of them on both UAVFlow val and test in the runs measured (README, "Averaging the snapshots").
+one of them on both UAVFlow val and test in the runs measured (docs/training.md, "Averaging the snapshots").
 
 Only snapshots that share a basin average to a working model: two runs of the same config from the
 same seed that differ in one loss weight averaged to 13% SR. So this is for one run's snapshots

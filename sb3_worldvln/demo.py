@@ -6,7 +6,7 @@ budget, evaluates all of them beside the oracle, hover and random baselines on t
 and writes into ``--out``: ``model.zip`` (the final GRPO model: ``GRPO.load`` and ``sb3-worldvln eval``
 read it), ``report.md``, ``results.json``, ``curves.png`` (validation SR against environment
 segments), ``frames.png`` (what the policy sees) and ``trajectories.png`` (top-down paths). It is a
-small :mod:`sb3_worldvln.compare` run; ``--full`` runs the full comparison behind the README's
+small :mod:`sb3_worldvln.compare` run; ``--full`` runs the full comparison behind docs/comparison.md's
 figures (every method, three seeds) and ``--smoke`` a seconds-long check of the whole pipeline.
 Interrupted runs resume: finished parts in ``--out`` are reused.
 """
@@ -33,7 +33,7 @@ MODES = {
     # About 6 minutes on a 2-core CPU, peak memory about 1 GB.
     "default": CompareConfig(methods=DEMO_METHODS, seeds=(0,), demo_episodes=1000, sft_minutes=4.0,
                              rl_timesteps=3072, eval_episodes=100, curve_points=3, curve_episodes=40),
-    # The comparison behind the README's figures.
+    # The comparison behind docs/comparison.md's figures.
     "full": CompareConfig(methods=METHODS, seeds=(0, 1, 2)),
     # Seconds: every stage runs, nothing learns (CI).
     "smoke": CompareConfig(methods=DEMO_METHODS, seeds=(0,), demo_episodes=8, sft_minutes=0.1,
@@ -49,7 +49,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", default="demo_out", help="output folder (default: %(default)s)")
     mode = parser.add_mutually_exclusive_group()
     mode.add_argument("--full", action="store_const", const="full", dest="mode",
-                      help="the full comparison behind the README's figures (hours)")
+                      help="the full comparison behind docs/comparison.md's figures (hours)")
     mode.add_argument("--smoke", action="store_const", const="smoke", dest="mode",
                       help="seconds: every stage runs on tiny budgets (CI)")
     parser.set_defaults(mode="default")

@@ -49,7 +49,7 @@ class WorldVLNConfig:
     :param dead_code_threshold: while the tokenizer trains, a code whose share of the assignments
         (moving average) falls below this fraction of the uniform share 1 / ``codebook_size`` is
         restarted at a residual vector of the current batch's finest scale (0 disables). Without
-        restarts the codebook collapsed to a handful of codes (see README).
+        restarts the codebook collapsed to a handful of codes (see docs/training.md).
     :param dead_code_pool: where a dead code restarts: ``"finest"`` (on a residual of the finest scale
         that uses its codebook) or ``"all"`` (of any scale, the behaviour before; a code restarted on a
         coarse residual could collapse the whole tokenizer, see ``MultiScaleQuantizer``). Training only.
@@ -101,7 +101,7 @@ class WorldVLNConfig:
     :param decoder_world_state: the decoder also reads the world model's final hidden state at the
         predicted clip (pooled, added to every decoder token through a zero-initialised projection).
         Without it the instruction reaches the actions only through the predicted code vectors, and
-        stage 1 on this CPU stayed near 0% SR even on text-only classes (Shift, Rotate); see README.
+        stage 1 on this CPU stayed near 0% SR even on text-only classes (Shift, Rotate); see docs/training.md.
     :param action_head: ``"categorical"`` (bins per action value, the default) or ``"gaussian"``.
     :param n_bins: equal bins over [-1, 1] per action value (odd, so one bin is centred on 0).
     :param hl_gauss_sigma: HL-Gauss soft target width, in bin widths.

@@ -13,7 +13,7 @@ Sequence layout (every part is a block of tokens, its attention is set by an exp
   clips (which never see clip c's pred blocks). It sees the prefix and summaries of clips <= c.
   Clip 0 is the first frame: a summary only, never predicted. With ``config.frame_stem_downsample``
   the summary also holds tokens of clip c's newest raw frame from a trainable convolution
-  (:class:`FrameStem`): a 16x tokenizer keeps a median fifth of a small object's pixels (README,
+  (:class:`FrameStem`): a 16x tokenizer keeps a median fifth of a small object's pixels (docs/training.md,
   "What caps the visual classes"), and a summary is never a target, so it can carry more than the
   tokens do without leaking anything the model has to predict.
 

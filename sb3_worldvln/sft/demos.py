@@ -54,7 +54,7 @@ class DemoSpec:
         ``"mixed"`` gives each episode the Fixed or an Open-train phrasing with equal odds (drawn from
         ``seed`` and the episode id): a policy trained on Fixed phrasings alone reached a third of its
         Fixed SR on Open ones; mixed phrasings narrow that gap but learn slower in the same budget
-        (README, stage 1). The held-out phrasings (``"heldout"``) are refused: stage 1 never sees them
+        (docs/training.md). The held-out phrasings (``"heldout"``) are refused: stage 1 never sees them
         (:mod:`sb3_worldvln.envs.instructions`).
     :param noise_prob: probability that a segment executes a perturbed action (DAgger-style states off
         the expert path). Training keeps such a segment as history only (see

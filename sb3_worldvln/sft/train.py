@@ -130,7 +130,7 @@ class SFTConfig:
         Every model saved once it holds a sample (snapshots, ``model.zip``, the model returned) carries
         the averaged weights, and the run's own weights go next to it as ``<name>_raw.zip``. Stage 1's
         SR swings by several points between snapshots 15 minutes apart; the mean of one run's last four
-        snapshots scored at or above each of them (README, "Averaging the snapshots").
+        snapshots scored at or above each of them (docs/training.md, "Averaging the snapshots").
     :param average_every: main steps between samples of the weight average.
     :param log_every: steps between tensorboard / progress-bar updates.
     :param seed: torch and batch sampling seed.
