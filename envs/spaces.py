@@ -58,6 +58,27 @@ def observation_space(config) -> spaces.Dict:
     })
 
 
+def interface_fields(observation_space: spaces.Space, action_space: spaces.Space) -> dict[str, Any]:
+    """The :class:`~sb3_worldvln.envs.config.InterfaceConfig` fields that a model trained on these
+    spaces fixes: frames (T, H, W, 3) -> height, width, context_frames = T - 1; instruction (L,) ->
+    instruction_len, vocab_size, tokenizer; action (K, 4) -> segment_len. Commands that run a saved
+    model build their env from these, so a model trained at 32x32 runs at 32x32 and reads its own ids.
+
+    :raises ValueError: if the spaces are not those of this project's drone envs.
+    """
+    spaces_ = getattr(observation_space, "spaces", None)
+    if not spaces_ or "frames" not in spaces_ or "instruction" not in spaces_:
+        raise ValueError(f"the model's observation space is not the simulator's Dict(frames, instruction, state): "
+                         f"{observation_space}")
+    frames, instruction = spaces_["frames"].shape, spaces_["instruction"]
+    if len(frames) != 4 or len(action_space.shape) != 2 or action_space.shape[1] != ACTION_DIM:
+        raise ValueError(f"the model's spaces are not the simulator's (frames (T, H, W, 3), action (K, 4)): "
+                         f"{observation_space}, {action_space}")
+    return dict(height=int(frames[1]), width=int(frames[2]), context_frames=int(frames[0]) - 1,
+                instruction_len=int(instruction.shape[0]), vocab_size=int(np.max(instruction.high)) + 1,
+                tokenizer=instruction_tokenizer(instruction), segment_len=int(action_space.shape[0]))
+
+
 def action_space(config) -> spaces.Box:
     """``Box(-1, 1, (K, 4))``: K = ``config.segment_len`` body-frame waypoints (dx, dy, dz, dyaw)."""
     return spaces.Box(-1.0, 1.0, (config.segment_len, ACTION_DIM), np.float32)

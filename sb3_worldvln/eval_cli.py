@@ -37,7 +37,7 @@ from sb3_worldvln import evaluation as ev
 from sb3_worldvln.checkpoints import load_model
 from sb3_worldvln.distributions import DETERMINISTIC_MODES
 from sb3_worldvln.envs.instructions import STYLES, InstructionGrammar
-from sb3_worldvln.envs.spaces import instruction_tokenizer
+from sb3_worldvln.envs.spaces import interface_fields
 from sb3_worldvln.io import atomic_write_text
 from sb3_worldvln.vocabulary import template_texts, warn_unknown_words
 
@@ -154,24 +154,11 @@ def parse_styles(values: Sequence[str]) -> list[str]:
 
 
 def model_env_config(model) -> dict[str, Any]:
-    """Env config fields implied by a model's spaces: frames (T, H, W, 3) -> height, width,
-    context_frames = T - 1; instruction (L,) -> instruction_len, vocab_size, tokenizer; action (K, A) ->
-    segment_len.
+    """Env config fields implied by a model's spaces (:func:`~sb3_worldvln.envs.spaces.interface_fields`).
 
     :raises ValueError: if the model was not trained on the simulator's spaces.
     """
-    obs_space, action_space = model.observation_space, model.action_space
-    spaces_ = getattr(obs_space, "spaces", None)
-    if not spaces_ or "frames" not in spaces_ or "instruction" not in spaces_:
-        raise ValueError(f"the model's observation space is not the simulator's Dict(frames, instruction, state): "
-                         f"{obs_space}")
-    frames, instruction = spaces_["frames"].shape, spaces_["instruction"]
-    if len(frames) != 4 or len(action_space.shape) != 2 or action_space.shape[1] != 4:
-        raise ValueError(f"the model's spaces are not the simulator's (frames (T, H, W, 3), action (K, 4)): "
-                         f"{obs_space}, {action_space}")
-    return dict(height=int(frames[1]), width=int(frames[2]), context_frames=int(frames[0]) - 1,
-                instruction_len=int(instruction.shape[0]), vocab_size=int(np.max(instruction.high)) + 1,
-                tokenizer=instruction_tokenizer(instruction), segment_len=int(action_space.shape[0]))
+    return interface_fields(model.observation_space, model.action_space)
 
 
 def _env_config(args: argparse.Namespace, model) -> dict[str, Any]:

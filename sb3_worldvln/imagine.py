@@ -19,15 +19,10 @@ import numpy as np
 
 from sb3_worldvln.envs.config import EnvConfig
 from sb3_worldvln.envs.core import SimulatorCore
+from sb3_worldvln.envs.instructions import STYLES
+from sb3_worldvln.envs.spaces import interface_fields
 from sb3_worldvln.errors import UsageError
 from sb3_worldvln.evaluation import SUITE_ALIASES
-
-
-def env_config_for(model) -> dict:
-    """EnvConfig fields implied by a model's spaces (frame size, history length, K)."""
-    frames = model.observation_space["frames"].shape
-    return dict(height=int(frames[1]), width=int(frames[2]), context_frames=int(frames[0]) - 1,
-                segment_len=int(model.action_space.shape[0]))
 
 
 def imagine_episode(model, suite: str, episode_id: int, split: str = "test", instructions: str = "fixed",
@@ -45,7 +40,8 @@ def imagine_episode(model, suite: str, episode_id: int, split: str = "test", ins
 
 def _fly(model, suite: str, episode_id: int, split: str, instructions: str, **env_config) -> dict:
     suite = SUITE_ALIASES[suite]
-    config = EnvConfig.from_kwargs(suite=suite, **{**env_config_for(model), **env_config})
+    fields = interface_fields(model.observation_space, model.action_space)
+    config = EnvConfig.from_kwargs(suite=suite, **{**fields, **env_config})
     core = SimulatorCore(config, 1, split=split, instructions=instructions)
     infos = core.reset_slots([0], [np.random.default_rng(0)], [{"episode_id": int(episode_id)}])
     policy = model.policy
@@ -118,13 +114,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--suite", default="uavflow", choices=sorted(SUITE_ALIASES))
     parser.add_argument("--episode-id", type=int, default=0)
     parser.add_argument("--split", default="test", choices=("train", "val", "test"))
-    parser.add_argument("--instructions", default="fixed", help="fixed, open or a user phrasing file")
+    parser.add_argument("--instructions", default="fixed",
+                        help="fixed, open, heldout, mixed or a user phrasing file (default: %(default)s)")
     parser.add_argument("--out", required=True, help="output folder")
     parser.add_argument("--scale", type=int, default=2, help="pixel upscaling of the pictures")
 
 
 def run(args: argparse.Namespace) -> int:
     model = _load_checked(args)
+    if args.instructions not in STYLES:  # a user's file: say which of its words the model cannot read
+        from sb3_worldvln.vocabulary import template_texts, warn_unknown_words
+
+        warn_unknown_words(model, template_texts(args.instructions), args.instructions)
     result = imagine_episode(model, args.suite, args.episode_id, args.split, args.instructions)
     stem = f"imagine_{SUITE_ALIASES[args.suite]}_{args.split}_{args.episode_id}"
     paths = write_probe(result, args.out, stem, args.scale)

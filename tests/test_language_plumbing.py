@@ -39,6 +39,9 @@ def test_eval_rebuilds_the_glove_env_and_names_unknown_words(tmp_path, capsys):
     assert f"does not know these words of {phrasings}: skedaddle, zorblax (tokenizer glove-v1)" in err
     report = json.loads(out.read_text())
     assert set(report["rows"]) == {"fixed", str(phrasings)} and report["env_config"]["tokenizer"] == "glove-v1"
+    rc = main(["imagine", "--model", str(tmp_path / "glove.zip"), "--episode-id", "3", "--instructions",
+               str(phrasings), "--out", str(tmp_path / "imagine")])
+    assert rc == 0 and "skedaddle, zorblax" in capsys.readouterr().err
 
 
 def test_compare_config_carries_the_tokenizer_to_every_env():
