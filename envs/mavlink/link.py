@@ -5,8 +5,14 @@ into a thread-safe :class:`VehicleState`, runs the tick hooks (the safety superv
 companion HEARTBEAT at 1 Hz, sends queued commands and streams the position setpoint at
 ``setpoint_hz`` with a speed ramp toward the current goal. Other threads talk to it through
 :meth:`set_goal`, :meth:`hold`, :meth:`command` (blocking, COMMAND_ACK with retries),
-:meth:`set_mode` (confirmed from HEARTBEAT) and :meth:`send_command_nowait` (for the supervisor,
-which runs inside the I/O thread and must never block).
+:meth:`set_mode` (confirmed from HEARTBEAT), :meth:`enter_offboard` (the pre-stream PX4 needs, then
+OFFBOARD/GUIDED with a bounded retry) and :meth:`send_command_nowait` (for the supervisor, which runs
+inside the I/O thread and must never block).
+
+Autopilots send HEARTBEAT at 1 Hz and nothing extra on a change, so a mode or arming change shows
+up to a second after its COMMAND_ACK: confirmations wait at least :data:`CONFIRM_WAIT_S` per attempt.
+A refusal's :class:`CommandError` quotes the STATUSTEXT the vehicle sent around it (PX4 explains
+there why), and a missing COMMAND_ACK on a link signed on one side only says so.
 
 Setpoints are absolute ``MAV_FRAME_LOCAL_NED`` position + yaw: PX4 rejects BODY_OFFSET_NED and
 ArduPilot re-applies offsets when a setpoint is resent, so body-frame goals are converted on this side
@@ -33,11 +39,21 @@ _POSITION_YAW_MASK = (0b111 << 3) | (0b111 << 6) | (1 << 11)  # use position + y
 
 
 class CommandError(RuntimeError):
-    """A command was refused by the vehicle or never acknowledged."""
+    """A command was refused by the vehicle (``result`` is its MAV_RESULT) or never acknowledged
+    (``result`` is None)."""
+
+    def __init__(self, message: str, result: int | None = None) -> None:
+        super().__init__(message)
+        self.result = result
 
 
 # Mode/arming commands are re-sent this many times while HEARTBEAT does not show their effect.
 _CONFIRM_ATTEMPTS = 3
+HEARTBEAT_PERIOD_S = 1.0
+"""The autopilots' HEARTBEAT period (MAVLink's heartbeat microservice: 1 Hz)."""
+CONFIRM_WAIT_S = 1.5 * HEARTBEAT_PERIOD_S
+"""Shortest wait for a HEARTBEAT confirming a change: one period plus transport jitter."""
+_TEXT_WAIT_S = 0.3  # a refusal's STATUSTEXT can follow its COMMAND_ACK by a few loops
 
 
 @dataclass
@@ -95,7 +111,17 @@ class VehicleState:
     """Latest telemetry. Times are ``time.monotonic()`` seconds at reception; NaN / -inf = never.
 
     ``position`` (3,) LOCAL_NED metres, ``velocity`` (3,) m/s, ``yaw`` radians clockwise from north.
+    ``altitude_amsl`` / ``relative_altitude`` (GLOBAL_POSITION_INT) and ``home_amsl`` (HOME_POSITION)
+    in metres; ``landed_state`` is EXTENDED_SYS_STATE's ``MAV_LANDED_STATE``.
     """
+
+    @property
+    def home_altitude_amsl(self) -> float:
+        """Home's altitude above mean sea level, metres: HOME_POSITION's, else GLOBAL_POSITION_INT's
+        altitude minus its height above home; NaN when neither has arrived."""
+        if math.isfinite(self.home_amsl):
+            return self.home_amsl
+        return self.altitude_amsl - self.relative_altitude
 
     position: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))
     velocity: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))
@@ -109,12 +135,45 @@ class VehicleState:
     flavour: str = ""
     landed_state: int = 0
     battery_pct: float = math.nan
+    altitude_amsl: float = math.nan
+    relative_altitude: float = math.nan
+    home_amsl: float = math.nan
     position_jumps: int = 0
 
     @property
     def pose_ned(self) -> np.ndarray:
         """(4,) north, east, down, yaw_ned."""
         return np.array([*self.position, self.yaw])
+
+
+class SetpointRamp:
+    """The streamed setpoint's motion toward a goal: speed ramps up at ``accel_m_s2`` to
+    ``max_speed_m_s`` and down so it stops on the goal; yaw turns at ``max_yaw_rate_deg_s``.
+
+    ``setpoint`` and goals are (4,) north, east, down (metres), yaw_ned (radians).
+    """
+
+    def __init__(self, max_speed_m_s: float, accel_m_s2: float, max_yaw_rate_deg_s: float) -> None:
+        self.max_speed, self.accel, self.yaw_rate = max_speed_m_s, accel_m_s2, math.radians(max_yaw_rate_deg_s)
+        self.setpoint: np.ndarray | None = None
+        self.speed = 0.0
+
+    def reset(self, pose: np.ndarray) -> None:
+        """Stand still at ``pose``."""
+        self.setpoint, self.speed = np.array(pose, dtype=np.float64), 0.0
+
+    def step(self, goal: np.ndarray, dt: float) -> np.ndarray:
+        """Move the setpoint ``dt`` seconds toward ``goal``; returns a copy of it."""
+        sp = self.setpoint
+        delta = goal[:3] - sp[:3]
+        d = float(np.linalg.norm(delta))
+        self.speed = min(self.max_speed, self.speed + self.accel * dt, math.sqrt(2 * self.accel * d))
+        if d > 1e-9:
+            sp[:3] += delta / d * min(d, self.speed * dt)
+        dyaw = math.remainder(goal[3] - sp[3], 2 * math.pi)
+        step = self.yaw_rate * dt
+        sp[3] = math.remainder(sp[3] + float(np.clip(dyaw, -step, step)), 2 * math.pi)
+        return sp.copy()
 
 
 class MAVLinkLink:
@@ -140,8 +199,8 @@ class MAVLinkLink:
         # setpoint streaming (NED + yaw); only the I/O thread reads these after start
         self._streaming = False
         self._goal: np.ndarray | None = None
-        self._sp: np.ndarray | None = None
-        self._speed = 0.0
+        self._ramp = SetpointRamp(config.max_speed_m_s, config.accel_m_s2, config.max_yaw_rate_deg_s)
+        self.stream_started_at = math.inf  # when the first setpoint of the current stream went out
         self._hold_request = False
         self.last_hold_time = -math.inf
         self.setpoints_sent = 0
@@ -210,7 +269,9 @@ class MAVLinkLink:
         pose = self.wait_for(lambda s: np.isfinite(s.pose_ned).all(), self.config.connect_timeout_s,
                              "position telemetry before streaming setpoints").pose_ned
         with self._lock:
-            self._goal, self._sp, self._speed = pose.copy(), pose.copy(), 0.0
+            self._goal = pose.copy()
+            self._ramp.reset(pose)
+            self.stream_started_at = math.inf
             self._streaming = True
 
     def stop_streaming(self) -> None:
@@ -274,17 +335,39 @@ class MAVLinkLink:
                 break
         name = mavlink.enums["MAV_CMD"].get(command)
         raise CommandError(f"no COMMAND_ACK for {name.name if name else command} after {retries + 1} "
-                           f"attempts of {timeout_s:.2f} s on {self.config.uri}")
+                           f"attempts of {timeout_s:.2f} s on {self.config.uri}{self._signing_hint()}")
+
+    def _signing_hint(self) -> str:
+        """Why commands may go unanswered when only one side signs (empty when nothing suggests it)."""
+        signing = self._conn.mav.signing
+        if self.config.signing_key is None and signing.sig_count > 0:
+            return ("; the vehicle signs its packets (MAVLink 2 signing) and this link has no signing key, so "
+                    "the vehicle probably ignores our unsigned commands: pass the vehicle's signing_key")
+        if self.config.signing_key is not None and signing.reject_count + signing.badsig_count > 0:
+            return ("; packets from the vehicle failed our MAVLink 2 signing check: check that both sides use "
+                    "the same signing key")
+        return ""
+
+    def texts_since(self, t0: float) -> list[str]:
+        """STATUSTEXT lines received at or after ``t0`` (``time.monotonic()`` seconds), oldest first."""
+        return [text for t, _, text in list(self.statustexts) if t >= t0]
 
     def command_ok(self, command: int, params: tuple = (), what: str = "") -> None:
-        """:meth:`command`, raising :class:`CommandError` unless the result is ACCEPTED."""
+        """:meth:`command`, raising :class:`CommandError` unless the result is ACCEPTED; the error
+        quotes the STATUSTEXT the vehicle sent from just before the command until just after the ACK."""
+        t0 = time.monotonic() - _TEXT_WAIT_S
         result = self.command(command, params)
         if result != mavlink.MAV_RESULT_ACCEPTED:
             names = mavlink.enums["MAV_RESULT"]
             name = names[result].name if result in names else result
-            raise CommandError(f"{what or command} refused by the vehicle: {name}")
+            deadline = time.monotonic() + _TEXT_WAIT_S
+            while not self.texts_since(t0) and time.monotonic() < deadline:
+                time.sleep(0.01)
+            texts = self.texts_since(t0)
+            said = f"; the vehicle said: {' | '.join(repr(t) for t in texts)}" if texts else ""
+            raise CommandError(f"{what or command} refused by the vehicle: {name}{said}", result)
 
-    def set_mode(self, name: str, timeout_s: float = 3.0) -> None:
+    def set_mode(self, name: str, timeout_s: float = 3 * CONFIRM_WAIT_S) -> None:
         """Command mode ``name`` and wait until the vehicle's HEARTBEAT reports it.
 
         :raises CommandError: refused, not acknowledged, or not confirmed within ``timeout_s``.
@@ -292,7 +375,7 @@ class MAVLinkLink:
         self._command_confirmed(mavlink.MAV_CMD_DO_SET_MODE, modes.set_mode_params(self.state.flavour, name),
                                 lambda s: s.mode == name, timeout_s, f"mode {name}")
 
-    def arm(self, timeout_s: float = 3.0) -> None:
+    def arm(self, timeout_s: float = 3 * CONFIRM_WAIT_S) -> None:
         self._command_confirmed(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, (1.0,), lambda s: s.armed, timeout_s,
                                 "arming")
 
@@ -307,11 +390,36 @@ class MAVLinkLink:
             self.command_ok(command, params, what=what)
             remaining = deadline - time.monotonic()
             try:
-                self.wait_for(confirmed, max(0.1, remaining / (attempts - attempt)), f"HEARTBEAT confirming {what}")
+                wait = max(CONFIRM_WAIT_S, remaining / (attempts - attempt))
+                self.wait_for(confirmed, wait, f"HEARTBEAT confirming {what}")
                 return
             except CommandError:
                 if attempt == attempts - 1:
                     raise
+
+    def enter_offboard(self, prestream_s: float, retries: int = 3, retry_wait_s: float = 0.5) -> None:
+        """Stream the hold setpoint for ``prestream_s`` seconds (PX4 accepts OFFBOARD only after more
+        than 1 s of stream), then command OFFBOARD (ArduPilot: GUIDED) and wait for HEARTBEAT to show it,
+        asking again up to ``retries`` times ``retry_wait_s`` apart while the vehicle answers
+        ``MAV_RESULT_TEMPORARILY_REJECTED``.
+
+        :raises CommandError: refused otherwise (quoting the vehicle's STATUSTEXT), or not confirmed.
+        """
+        if not self.streaming:
+            self.start_streaming()
+        self.wait_for(lambda s: math.isfinite(self.stream_started_at), self.config.connect_timeout_s,
+                      "the first streamed setpoint")
+        remaining = self.stream_started_at + prestream_s - time.monotonic()
+        if remaining > 0:
+            time.sleep(remaining)
+        for attempt in range(retries + 1):
+            try:
+                self.set_mode("OFFBOARD")
+                return
+            except CommandError as e:
+                if e.result != mavlink.MAV_RESULT_TEMPORARILY_REJECTED or attempt == retries:
+                    raise
+            time.sleep(retry_wait_s)
 
     def wait_for(self, predicate: Callable[[VehicleState], bool], timeout_s: float,
                  what: str) -> VehicleState:
@@ -375,6 +483,10 @@ class MAVLinkLink:
                     updates.update(position=pos, velocity=np.array([m.vx, m.vy, m.vz]), t_position=now)
                 elif kind == "ATTITUDE":
                     updates.update(yaw=float(m.yaw), t_attitude=now)
+                elif kind == "GLOBAL_POSITION_INT":
+                    updates.update(altitude_amsl=m.alt / 1000.0, relative_altitude=m.relative_alt / 1000.0)
+                elif kind == "HOME_POSITION":
+                    updates["home_amsl"] = m.altitude / 1000.0
                 elif kind == "EXTENDED_SYS_STATE":
                     updates["landed_state"] = int(m.landed_state)
                 elif kind == "SYS_STATUS":
@@ -402,22 +514,23 @@ class MAVLinkLink:
             self._outbox.popleft()(mav)
         with self._lock:
             hold, self._hold_request = self._hold_request, False
+            ramp = self._ramp
             if hold:
                 pose = self._state.pose_ned
                 if not np.isfinite(pose).all():
-                    pose = self._sp if self._sp is not None else pose
+                    pose = ramp.setpoint if ramp.setpoint is not None else pose
                 if np.isfinite(pose).all():
-                    self._goal, self._sp, self._speed = pose.copy(), pose.copy(), 0.0
+                    self._goal = pose.copy()
+                    ramp.reset(pose)
                 self.last_hold_time = now
-            if not self._streaming or self._sp is None:
+            if not self._streaming or ramp.setpoint is None:
                 return
             due = hold or now - self._last_sp_sent >= 1.0 / self.config.setpoint_hz
             if not due:
                 return
             dt = min(now - self._last_sp_sent, 0.2)
             self._last_sp_sent = now
-            self._advance(dt)
-            sp = self._sp.copy()
+            sp = ramp.step(self._goal, dt)
         if self.guard is not None:
             guarded = self.guard(sp)
             if guarded is None:
@@ -429,15 +542,4 @@ class MAVLinkLink:
             mavlink.MAV_FRAME_LOCAL_NED, _POSITION_YAW_MASK, float(sp[0]), float(sp[1]), float(sp[2]),
             0.0, 0.0, 0.0, 0.0, 0.0, 0.0, float(sp[3]), 0.0)
         self.setpoints_sent += 1
-
-    def _advance(self, dt: float) -> None:
-        """Move the setpoint toward the goal: speed ramps up at ``accel`` and down so it stops there."""
-        c = self.config
-        delta = self._goal[:3] - self._sp[:3]
-        d = float(np.linalg.norm(delta))
-        self._speed = min(c.max_speed_m_s, self._speed + c.accel_m_s2 * dt, math.sqrt(2 * c.accel_m_s2 * d))
-        if d > 1e-9:
-            self._sp[:3] += delta / d * min(d, self._speed * dt)
-        dyaw = math.remainder(self._goal[3] - self._sp[3], 2 * math.pi)
-        step = math.radians(c.max_yaw_rate_deg_s) * dt
-        self._sp[3] = math.remainder(self._sp[3] + float(np.clip(dyaw, -step, step)), 2 * math.pi)
+        self.stream_started_at = min(self.stream_started_at, now)

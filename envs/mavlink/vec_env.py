@@ -15,13 +15,23 @@ key              space                                content
 ===============  ===================================  ==========================================
 
 Action: Box(-1, 1, (K, 4), float32), K body-frame waypoints (dx fwd, dy left, dz up, dyaw ccw) scaled
-by ``step_m`` and ``step_yaw_deg``. A step clamps the segment (:func:`~.safety.clamp_segment`), chains
+by ``step_m`` and ``step_yaw_deg``; values outside [-1, 1] are clipped, and a NaN or infinity anywhere
+raises ``ValueError`` naming its index before anything is commanded (the hold setpoint keeps
+streaming), the simulator's contract. A step clamps the segment (:func:`~.safety.clamp_segment`), chains
 it from the previous *commanded* goal into absolute LOCAL_NED targets (:mod:`.geometry`), guards each
 (geofence, altitude), and flies them one by one: a waypoint is done within ``waypoint_tolerance_m`` /
 ``waypoint_tolerance_deg`` or after its timeout; a frame is captured after each, so a step returns K
 new frames. Reward is 0 (nothing measures success on a real flight); ``info`` has ``instruction``,
 ``safety_events`` and, at the episode end, ``trajectory`` (N, 4) world poses and ``end_reason``
 (``"stop"``, ``"max_segments"``, or a safety reason).
+
+Episode start: unless airborne, arm and take off (needs ``safety.allow_arming``): PX4 gets
+``MAV_CMD_NAV_TAKEOFF`` with param7 = home AMSL + ``takeoff_altitude_m`` (PX4 reads it as AMSL and
+raises it to home + ``MIS_TAKEOFF_ALT`` when lower, so keep ``MIS_TAKEOFF_ALT`` <= ``takeoff_altitude_m``),
+ArduPilot the relative altitude from GUIDED. The env waits until the takeoff has finished (landed state
+in air, altitude reached, the vehicle back in its hold mode), then streams the hold setpoint for
+``offboard_prestream_s`` (PX4 accepts OFFBOARD only after more than a second of stream) and enters
+OFFBOARD/GUIDED, asking again while the vehicle answers ``MAV_RESULT_TEMPORARILY_REJECTED``.
 
 Episode end: a stop segment (every waypoint under ``stop_translation_m`` and ``stop_yaw_deg``),
 ``max_segments``, or any safety response. The next episode starts where the vehicle is (it never
@@ -81,7 +91,13 @@ class MAVLinkEnvConfig(InterfaceConfig):
     :param instruction: the instruction used until :meth:`MAVLinkVecEnv.set_instruction`.
     :param waypoint_tolerance_m, waypoint_tolerance_deg: a waypoint is reached within these.
     :param waypoint_timeout_s: extra time past the nominal flight time before moving on, seconds.
-    :param takeoff_altitude_m: altitude of an env-commanded takeoff (needs ``safety.allow_arming``).
+    :param takeoff_altitude_m: altitude of an env-commanded takeoff above home, metres (needs
+        ``safety.allow_arming``; PX4 climbs to at least its ``MIS_TAKEOFF_ALT``).
+    :param takeoff_timeout_s: how long the takeoff may take until it has finished, seconds.
+    :param offboard_prestream_s: PX4: seconds of setpoint stream before asking for OFFBOARD (PX4 needs
+        more than 1 s; the default leaves margin for link jitter). ArduPilot's GUIDED needs none.
+    :param offboard_retries: further OFFBOARD/GUIDED requests while the vehicle answers
+        ``MAV_RESULT_TEMPORARILY_REJECTED`` (0.5 s apart).
     :param signing_key: MAVLink 2 signing secret for every link, or None.
     :param connect_timeout_s: per vehicle.
     :param log_dir: flight logs root, or None for no log (do log real flights).
@@ -94,6 +110,9 @@ class MAVLinkEnvConfig(InterfaceConfig):
     waypoint_tolerance_deg: float = 10.0
     waypoint_timeout_s: float = 3.0
     takeoff_altitude_m: float = 2.5
+    takeoff_timeout_s: float = 30.0
+    offboard_prestream_s: float = 1.5
+    offboard_retries: int = 3
     signing_key: str | bytes | None = None
     connect_timeout_s: float = 5.0
     log_dir: str | None = "flight_logs"
@@ -105,15 +124,41 @@ class MAVLinkEnvConfig(InterfaceConfig):
         if not 1 <= len(self.connect) <= 64:
             raise ValueError(f"connect has {len(self.connect)} URIs; valid: 1 to 64")
         super().__post_init__()
-        for name in ("waypoint_tolerance_m", "waypoint_tolerance_deg", "waypoint_timeout_s", "takeoff_altitude_m"):
+        for name in ("waypoint_tolerance_m", "waypoint_tolerance_deg", "waypoint_timeout_s", "takeoff_altitude_m",
+                     "takeoff_timeout_s"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name}={getattr(self, name)!r} must be > 0")
+        if not 0 <= self.offboard_prestream_s <= 10:
+            raise ValueError(f"offboard_prestream_s={self.offboard_prestream_s} is out of range; valid: 0 to 10 "
+                             "(PX4 needs more than 1)")
+        if not 0 <= self.offboard_retries <= 10:
+            raise ValueError(f"offboard_retries={self.offboard_retries} is out of range; valid: 0 to 10")
         if isinstance(self.safety, dict):
             self.safety = SafetyConfig(**self.safety)
         fence = self.safety.geofence
         if not fence.min_altitude_m < self.takeoff_altitude_m < fence.max_altitude_m:
             raise ValueError(f"takeoff_altitude_m={self.takeoff_altitude_m} must lie inside the geofence "
                              f"altitude band ({fence.min_altitude_m}, {fence.max_altitude_m})")
+
+
+def check_finite(actions: np.ndarray) -> None:
+    """:raises ValueError: naming the first (vehicle, waypoint, component) index that is NaN or infinite."""
+    bad = np.argwhere(~np.isfinite(actions))
+    if len(bad):
+        index = tuple(int(i) for i in bad[0])
+        raise ValueError(f"actions{list(index)} = {actions[index]}: every action must be finite (NaN and "
+                         "infinity are refused; nothing was commanded)")
+
+
+def plan_segment(action: np.ndarray, config: MAVLinkEnvConfig) -> tuple[np.ndarray, list[str], bool]:
+    """One vehicle's finite ``(K, 4)`` action -> clamped body-frame steps, the clamps that acted, and
+    whether it is a stop segment. Values outside [-1, 1] are clipped first."""
+    c = config
+    deltas = scale_actions(np.clip(action, -1.0, 1.0), c.step_m, c.step_yaw_deg)
+    deltas, clamps = clamp_segment(deltas, c.safety)
+    stop = bool((np.linalg.norm(deltas[:, :3], axis=1) < c.stop_translation_m).all()
+                and (np.abs(deltas[:, 3]) < math.radians(c.stop_yaw_deg)).all())
+    return deltas, clamps, stop
 
 
 class _Vehicle:
@@ -223,12 +268,11 @@ class MAVLinkVecEnv(VecEnv):
             raise ValueError(f"actions must have shape {expected}, got "
                              f"{None if actions is None else actions.shape}")
         self._actions = None
+        check_finite(actions)  # before clipping: np.clip turns +-inf into +-1, a full-scale step
         plans, stops = [], []
         for v, a in zip(self.vehicles, actions):
-            deltas = scale_actions(np.clip(a, -1.0, 1.0), c.step_m, c.step_yaw_deg)  # NaN survives clip
-            deltas, clamps = clamp_segment(deltas, c.safety)
-            stops.append(bool((np.linalg.norm(deltas[:, :3], axis=1) < c.stop_translation_m).all()
-                              and (np.abs(deltas[:, 3]) < math.radians(c.stop_yaw_deg)).all()))
+            deltas, clamps, stop = plan_segment(a, c)
+            stops.append(stop)
             if v.log:
                 v.log.record("action", segment=v.segment, action=a, deltas=deltas, clamps=clamps)
             plans.append(deltas)
@@ -357,10 +401,9 @@ class MAVLinkVecEnv(VecEnv):
         if not airborne:
             self._take_off(v)
         if not (link.streaming and link.state.mode == "OFFBOARD"):
-            link.start_streaming()
-            time.sleep(0.6)  # PX4 wants the stream (> 2 Hz) before OFFBOARD
             sup.expect_mode("OFFBOARD")
-            link.set_mode("OFFBOARD")
+            prestream = c.offboard_prestream_s if link.state.flavour == "px4" else 0.0
+            link.enter_offboard(prestream, retries=c.offboard_retries)
             sup.engage("OFFBOARD")
         goal_ned = link.goal
         v.goal_enu = ned_to_enu(goal_ned)
@@ -381,13 +424,24 @@ class MAVLinkVecEnv(VecEnv):
         if not c.safety.allow_arming:
             raise OperatorRequired(f"vehicle {v.index} is on the ground or disarmed; arm and take off yourself, "
                                    "or set SafetyConfig(allow_arming=True)")
-        if link.state.flavour == "ardupilot":
+        px4 = link.state.flavour == "px4"
+        if px4:
+            # param7 is AMSL on PX4; param4-6 NaN: keep the current heading and position
+            home = link.wait_for(lambda s: math.isfinite(s.home_altitude_amsl), c.connect_timeout_s,
+                                 "the home altitude (HOME_POSITION or GLOBAL_POSITION_INT)").home_altitude_amsl
+            params = (0, 0, 0, math.nan, math.nan, math.nan, home + c.takeoff_altitude_m)
+            hold_mode = "HOLD"
+        else:
             v.supervisor.expect_mode("OFFBOARD")
-            link.set_mode("OFFBOARD")  # GUIDED: ArduCopter takes off only from there
+            link.set_mode("OFFBOARD")  # GUIDED: ArduCopter takes off only from there, to a relative altitude
+            params = (0, 0, 0, 0, 0, 0, c.takeoff_altitude_m)
+            hold_mode = "OFFBOARD"  # ArduCopter stays in GUIDED and holds there
         link.arm()
-        link.command_ok(mavlink.MAV_CMD_NAV_TAKEOFF, (0, 0, 0, math.nan, 0, 0, c.takeoff_altitude_m),
-                        what="takeoff")
-        link.wait_for(lambda s: -s.position[2] > c.takeoff_altitude_m - 0.2, 30.0, "takeoff altitude")
+        link.command_ok(mavlink.MAV_CMD_NAV_TAKEOFF, params, what="takeoff")
+        # streaming before the takeoff has finished would cut it short (ArduPilot) or race it (PX4)
+        link.wait_for(lambda s: s.landed_state == mavlink.MAV_LANDED_STATE_IN_AIR and s.mode == hold_mode
+                      and -s.position[2] > c.takeoff_altitude_m - 0.3, c.takeoff_timeout_s,
+                      f"the takeoff to {c.takeoff_altitude_m} m to finish (in air, back in {hold_mode})")
 
     def _obs(self) -> dict[str, np.ndarray]:
         c = self.config

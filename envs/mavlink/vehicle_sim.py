@@ -2,24 +2,52 @@
 
 It exists so that the whole companion stack (link, safety layer, :class:`MAVLinkVecEnv`, the ``fly``
 CLI) runs closed-loop on one machine, and so that an independent client (MAVSDK) can be checked
-against it. What it models, and the PX4 behaviour each part imitates:
+against it. By default it follows the autopilots' documented behaviour (``lenient=False``); each rule
+below names the page it follows:
 
-* Telemetry: HEARTBEAT (1 Hz, and at once after a mode or arming change), LOCAL_POSITION_NED and
-  ATTITUDE (30 Hz), GLOBAL_POSITION_INT (5 Hz), EXTENDED_SYS_STATE and SYS_STATUS (2 Hz, with sensor
-  health bits and the battery), STATUSTEXT for events, COMMAND_ACK for every command, HOME_POSITION and
-  AUTOPILOT_VERSION on request.
-* Modes and arming: arming only on the ground with battery; OFFBOARD (ArduPilot: GUIDED) is rejected
-  unless setpoints have been streaming at more than ``offboard_min_rate_hz``; losing the stream for
-  ``offboard_loss_timeout_s`` in OFFBOARD fails safe to HOLD (PX4 ``COM_OBL_RC_ACT``); TAKEOFF climbs
-  then holds; LAND descends and disarms on touchdown; RTL climbs, returns and lands; a critical
-  battery lands; leaving the vehicle's own geofence holds.
-* Setpoints: SET_POSITION_TARGET_LOCAL_NED in ``MAV_FRAME_LOCAL_NED`` only (position + yaw, or
-  velocity + yaw / yaw rate); other frames, BODY_OFFSET_NED included, are rejected as PX4 does.
-* Kinematics: speed-, vertical-speed-, acceleration- and yaw-rate-limited point mass that brakes
-  before its target (so it does not overshoot), ground at ``down = 0``.
-* Faults, callable from any thread: :meth:`drop_link`, :meth:`set_battery`, :meth:`pilot_set_mode`,
-  :meth:`set_packet_loss`; packet loss and latency on both directions; MAVLink 2 signing that can be
-  required (unsigned or wrongly signed packets are then ignored, counted and reported in STATUSTEXT).
+* OFFBOARD entry (PX4): refused with ``MAV_RESULT_TEMPORARILY_REJECTED`` and the STATUSTEXT
+  "Switching to Offboard is currently not available" until setpoints have streamed for more than
+  ``offboard_min_stream_s`` (1 s) at more than ``offboard_min_rate_hz`` (2 Hz); arming in OFFBOARD
+  needs the same. PX4 User Guide, *Offboard Mode* ("PX4 enables offboard control only after receiving
+  the signal for more than a second"), docs.px4.io/main/en/flight_modes/offboard.html.
+* Offboard loss (PX4): no setpoint for ``offboard_loss_timeout_s`` (``COM_OF_LOSS_T``, default 1.0 s)
+  in OFFBOARD switches to ``offboard_loss_mode`` (Hold here; ``COM_OBL_RC_ACT`` picks it on a real
+  vehicle). PX4 parameter reference, ``COM_OF_LOSS_T`` and ``COM_OBL_RC_ACT``,
+  docs.px4.io/main/en/advanced_config/parameter_reference.html.
+* Takeoff (PX4): ``MAV_CMD_NAV_TAKEOFF`` param7 is an altitude AMSL (the home is ``home_amsl_m``
+  above sea level); below home + ``MIS_TAKEOFF_ALT`` (``mis_takeoff_alt_m``, default 2.5 m) it is
+  raised to that with the STATUSTEXT "Using minimum takeoff altitude" (PX4 up to v1.14; later releases
+  use ``MIS_TAKEOFF_ALT`` only for a NaN param7), NaN means home + ``MIS_TAKEOFF_ALT``; AUTO.TAKEOFF
+  climbs, then the vehicle holds (AUTO.LOITER). MAVLink message and command reference,
+  ``MAV_CMD_NAV_TAKEOFF``, mavlink.io/en/messages/common.html#MAV_CMD_NAV_TAKEOFF; PX4 parameter
+  reference, ``MIS_TAKEOFF_ALT``.
+* ArduPilot (ArduCopter): GUIDED needs no setpoint stream and holds the last target when the stream
+  stops; takeoff only from GUIDED, armed, with param7 relative to home; it stays in GUIDED. ArduPilot
+  Copter docs, *Guided Mode* (ardupilot.org/copter/docs/ac2_guidedmode.html) and *Copter Commands in
+  Guided Mode* (ardupilot.org/dev/docs/copter-commands-in-guided-mode.html).
+* HEARTBEAT at 1 Hz only, none extra on a mode or arming change, so a companion sees a change up to a
+  second late. MAVLink *HEARTBEAT* (mavlink.io/en/messages/common.html#HEARTBEAT) and the heartbeat
+  microservice (mavlink.io/en/services/heartbeat.html). COMMAND_ACK for every COMMAND_LONG
+  (mavlink.io/en/services/command.html).
+* Inertia: a position loop (gain ``position_gain``) feeding a velocity loop with time constant
+  ``velocity_time_constant_s``, with speed, vertical-speed, acceleration and yaw-rate limits, so the
+  vehicle lags its setpoint and overshoots a little when it stops (a geofence margin is measurable).
+
+``lenient=True`` keeps the older, forgiving behaviour for quick experiments: OFFBOARD once the stream
+runs at more than 2 Hz, an extra HEARTBEAT on every change, param7 read as relative altitude, a 0.5 s
+offboard-loss timeout and a point mass that brakes exactly on its target.
+
+Also modelled: LOCAL_POSITION_NED and ATTITUDE (30 Hz), GLOBAL_POSITION_INT (5 Hz, AMSL and relative
+altitude), EXTENDED_SYS_STATE (landed state) and SYS_STATUS (2 Hz), HOME_POSITION and
+AUTOPILOT_VERSION on request; arming only on the ground with battery; LAND descends and disarms on
+touchdown; RTL climbs, returns and lands; a critical battery lands; leaving the vehicle's own geofence
+holds; SET_POSITION_TARGET_LOCAL_NED in ``MAV_FRAME_LOCAL_NED`` only (other frames are rejected).
+Faults, callable from any thread: :meth:`drop_link`, :meth:`set_battery`, :meth:`pilot_set_mode`,
+:meth:`set_packet_loss`; packet loss and latency on both directions; MAVLink 2 signing that can be
+required (unsigned or wrongly signed packets are then ignored, counted and reported in STATUSTEXT).
+Not modelled: attitude dynamics, wind, GPS/EKF errors, PX4 preflight checks, parameters over MAVLink,
+missions, RC input and the exact failsafe fall-backs. :meth:`step_offline` advances the physics in
+simulated time (no sockets) so long flights can be checked in seconds.
 
 It binds to 127.0.0.1 only and every loop is bounded.
 """
@@ -69,12 +97,18 @@ class SimVehicleConfig:
     :param max_speed_m_s, max_vertical_speed_m_s: speed limits, m/s (> 0).
     :param max_accel_m_s2: acceleration limit, m/s^2 (> 0).
     :param max_yaw_rate_deg_s: yaw rate limit, deg/s (> 0).
-    :param takeoff_altitude_m: default takeoff altitude, metres above home (> 0).
+    :param lenient: the older forgiving behaviour (see the module docstring) instead of the documented one.
+    :param home_amsl_m: altitude of home above mean sea level, metres (PX4 SITL's default home: 488 m).
+    :param mis_takeoff_alt_m: PX4 ``MIS_TAKEOFF_ALT``: default and minimum takeoff height above home, m.
     :param land_speed_m_s: descent speed in LAND and RTL, m/s (> 0).
     :param fence_radius_m, fence_max_altitude_m: the vehicle's own cylinder fence around home.
     :param offboard_min_rate_hz: setpoint rate needed to enter OFFBOARD (PX4: 2 Hz).
-    :param offboard_loss_timeout_s: setpoint silence after which OFFBOARD fails safe to HOLD (PX4's
-        ``COM_OF_LOSS_T``, default 1 s there; 0.5 s here so tests run faster).
+    :param offboard_min_stream_s: how long the stream must have run before OFFBOARD is accepted (PX4: 1 s).
+    :param offboard_loss_timeout_s: setpoint silence after which OFFBOARD fails safe (PX4's
+        ``COM_OF_LOSS_T``); None: 1.0 s, or 0.5 s when lenient.
+    :param offboard_loss_mode: the mode an offboard loss switches to (``COM_OBL_RC_ACT``; Hold here).
+    :param position_gain: position loop gain, 1/s (PX4 ``MPC_XY_P`` is about 1).
+    :param velocity_time_constant_s: velocity loop time constant, s (the inertia; 0 for none).
     :param auto_disarm_s: armed on the ground for this long without taking off disarms (PX4
         ``COM_DISARM_PRFLT``); 0 disables.
     :param packet_loss: probability of dropping each packet, each direction (0 to 0.9).
@@ -94,12 +128,18 @@ class SimVehicleConfig:
     max_vertical_speed_m_s: float = 2.0
     max_accel_m_s2: float = 4.0
     max_yaw_rate_deg_s: float = 120.0
-    takeoff_altitude_m: float = 2.5
+    lenient: bool = False
+    home_amsl_m: float = 488.0
+    mis_takeoff_alt_m: float = 2.5
     land_speed_m_s: float = 1.0
     fence_radius_m: float = 100.0
     fence_max_altitude_m: float = 50.0
     offboard_min_rate_hz: float = 2.0
-    offboard_loss_timeout_s: float = 0.5
+    offboard_min_stream_s: float = 1.0
+    offboard_loss_timeout_s: float | None = None
+    offboard_loss_mode: str = "HOLD"
+    position_gain: float = 1.8
+    velocity_time_constant_s: float = 0.25
     auto_disarm_s: float = 10.0
     packet_loss: float = 0.0
     latency_s: float = 0.0
@@ -122,10 +162,18 @@ class SimVehicleConfig:
         if not 10 <= self.rate_hz <= 500:
             raise ValueError(f"rate_hz={self.rate_hz} is out of range; valid: 10 to 500")
         for name in ("max_speed_m_s", "max_vertical_speed_m_s", "max_accel_m_s2", "max_yaw_rate_deg_s",
-                     "takeoff_altitude_m", "land_speed_m_s", "fence_radius_m", "fence_max_altitude_m",
-                     "offboard_min_rate_hz", "offboard_loss_timeout_s"):
+                     "mis_takeoff_alt_m", "land_speed_m_s", "fence_radius_m", "fence_max_altitude_m",
+                     "offboard_min_rate_hz", "offboard_min_stream_s", "position_gain"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name}={getattr(self, name)!r} must be > 0")
+        if self.offboard_loss_timeout_s is None:
+            self.offboard_loss_timeout_s = 0.5 if self.lenient else 1.0
+        if not self.offboard_loss_timeout_s > 0:
+            raise ValueError(f"offboard_loss_timeout_s={self.offboard_loss_timeout_s!r} must be > 0")
+        if not 0 <= self.velocity_time_constant_s <= 2:
+            raise ValueError(f"velocity_time_constant_s={self.velocity_time_constant_s} is out of range; "
+                             "valid: 0 to 2")
+        modes.encode_mode(self.flavour, self.offboard_loss_mode)
         if not 0 <= self.packet_loss <= 0.9:
             raise ValueError(f"packet_loss={self.packet_loss} is out of range; valid: 0 to 0.9")
         if not 0 <= self.latency_s <= 2:
@@ -201,7 +249,8 @@ class SimVehicle:
         self._sp_yaw: float | None = None
         self._sp_yaw_rate: float | None = None
         self._sp_times: collections.deque = collections.deque(maxlen=64)
-        self._takeoff_alt = c.takeoff_altitude_m
+        self._stream_since = -math.inf  # start of the current unbroken setpoint stream
+        self._takeoff_alt = c.mis_takeoff_alt_m
         self._rtl_phase = 0
         self._armed_since = 0.0
         self._in_fence = True
@@ -281,6 +330,18 @@ class SimVehicle:
             return {"position": self.position.copy(), "velocity": self.velocity.copy(), "yaw": self.yaw,
                     "armed": self.armed, "mode": self.mode, "landed": self._on_ground(),
                     "battery_pct": self.battery_pct}
+
+    def step_offline(self, dt: float, now: float, setpoint: np.ndarray | None = None) -> None:
+        """Advance the physics by ``dt`` seconds of simulated time (clock ``now``, seconds) without any
+        I/O, as if ``setpoint`` (4,) north, east, down, yaw_ned had just arrived as a position + yaw
+        SET_POSITION_TARGET_LOCAL_NED. For checking long flights faster than real time; do not mix
+        with :meth:`start`."""
+        with self._lock:
+            if setpoint is not None:
+                sp = np.asarray(setpoint, dtype=np.float64)
+                self._note_setpoint(now)
+                self._sp_pos, self._sp_vel, self._sp_yaw = sp[:3].copy(), None, float(sp[3])
+            self._step(dt, now)
 
     # ------------------------------------------------------------------ I/O
     def _link_down(self, now: float) -> bool:
@@ -367,7 +428,7 @@ class SimVehicle:
             self._armed_since = time.monotonic()
             self._hold, self._hold_yaw = self.position.copy(), self.yaw
             self._text(mavlink.MAV_SEVERITY_INFO, "Armed")
-            self._send_heartbeat()
+            self._extra_heartbeat()
             return mavlink.MAV_RESULT_ACCEPTED
         if not self.armed:
             return mavlink.MAV_RESULT_ACCEPTED
@@ -383,12 +444,12 @@ class SimVehicle:
             return mavlink.MAV_RESULT_UNSUPPORTED
         if name == "OFFBOARD":
             if self.config.flavour == "px4" and not self._setpoint_stream_ok(time.monotonic()):
-                self._text(mavlink.MAV_SEVERITY_CRITICAL, "Switching to Offboard rejected: no setpoints")
+                self._text(mavlink.MAV_SEVERITY_CRITICAL, "Switching to Offboard is currently not available")
                 return mavlink.MAV_RESULT_TEMPORARILY_REJECTED
         elif name in ("LAND", "RTL", "TAKEOFF") and not self.armed:
             return mavlink.MAV_RESULT_DENIED
         if name == "TAKEOFF":
-            self._takeoff_alt = self.config.takeoff_altitude_m
+            self._takeoff_alt = self.config.mis_takeoff_alt_m
         self._set_mode(name, reason="command")
         return mavlink.MAV_RESULT_ACCEPTED
 
@@ -398,9 +459,7 @@ class SimVehicle:
             return mavlink.MAV_RESULT_DENIED
         if self.config.flavour == "ardupilot" and self.mode != "OFFBOARD":
             return mavlink.MAV_RESULT_DENIED  # ArduCopter takes off only in GUIDED
-        # param7: altitude (home is at 0 m AMSL here, so AMSL = relative); NaN: the default
-        alt = p[6] if _finite(p[6]) and p[6] > 0.5 else self.config.takeoff_altitude_m
-        self._takeoff_alt = float(min(alt, self.config.fence_max_altitude_m))
+        self._takeoff_alt = float(min(self._takeoff_height(p[6]), self.config.fence_max_altitude_m))
         if self.config.flavour == "px4":
             self._set_mode("TAKEOFF", reason="command")
         else:
@@ -408,6 +467,19 @@ class SimVehicle:
             self._sp_vel = None
         self._armed_since = time.monotonic()
         return mavlink.MAV_RESULT_ACCEPTED
+
+    def _takeoff_height(self, param7) -> float:
+        """Height above home that a NAV_TAKEOFF's param7 asks for, as the flavour reads it."""
+        c = self.config
+        if not _finite(param7):
+            return c.mis_takeoff_alt_m
+        if c.lenient or c.flavour == "ardupilot":
+            return float(param7) if param7 > 0.5 else c.mis_takeoff_alt_m  # relative to home
+        height = float(param7) - c.home_amsl_m  # PX4: AMSL
+        if height < c.mis_takeoff_alt_m:
+            self._text(mavlink.MAV_SEVERITY_CRITICAL, f"Using minimum takeoff altitude: {c.mis_takeoff_alt_m:.2f} m")
+            height = c.mis_takeoff_alt_m
+        return height
 
     def _cmd_mode_if_armed(self, name: str) -> int:
         if not self.armed:
@@ -446,19 +518,27 @@ class SimVehicle:
         if (use_pos and not np.isfinite(pos).all()) or bad_vel:
             self.stats.rejected_setpoints += 1
             return
-        self.stats.setpoints += 1
-        self._sp_times.append(now)
+        self._note_setpoint(now)
         self._sp_pos = pos if use_pos else None
         self._sp_vel = vel if (use_vel and not use_pos) else None
         self._sp_yaw = float(msg.yaw) if not mask & _YAW_IGNORE and _finite(msg.yaw) else None
         self._sp_yaw_rate = (float(msg.yaw_rate) if not mask & _YAW_RATE_IGNORE and _finite(msg.yaw_rate)
                              else None)
 
+    def _note_setpoint(self, now: float) -> None:
+        """Count a setpoint; a gap longer than the minimum rate allows starts a new stream."""
+        self.stats.setpoints += 1
+        if not self._sp_times or now - self._sp_times[-1] > 1.0 / self.config.offboard_min_rate_hz:
+            self._stream_since = now
+        self._sp_times.append(now)
+
     def _setpoint_stream_ok(self, now: float) -> bool:
+        c = self.config
         window = 1.0
         recent = [t for t in self._sp_times if now - t <= window]
-        gap_ok = bool(recent) and now - recent[-1] <= 1.0 / self.config.offboard_min_rate_hz
-        return gap_ok and len(recent) > self.config.offboard_min_rate_hz * window
+        gap_ok = bool(recent) and now - recent[-1] <= 1.0 / c.offboard_min_rate_hz
+        rate_ok = gap_ok and len(recent) > c.offboard_min_rate_hz * window
+        return rate_ok and (c.lenient or now - self._stream_since > c.offboard_min_stream_s)
 
     # ------------------------------------------------------------------ state machine and physics
     def _on_ground(self) -> bool:
@@ -474,7 +554,7 @@ class SimVehicle:
             self._rtl_phase = 0
         if name == "OFFBOARD" and self._sp_pos is None and self._sp_vel is None:
             self._sp_pos = self.position.copy()
-        self._send_heartbeat()
+        self._extra_heartbeat()
 
     def _disarm(self, why: str) -> None:
         self.armed = False
@@ -482,7 +562,7 @@ class SimVehicle:
         self._text(mavlink.MAV_SEVERITY_INFO, f"Disarmed ({why})")
         if self.mode in ("LAND", "RTL", "TAKEOFF"):
             self._set_mode("HOLD", reason="landed")
-        self._send_heartbeat()
+        self._extra_heartbeat()
 
     def _targets(self, now: float) -> tuple[np.ndarray | None, np.ndarray | None, float | None]:
         """(target position or None, target velocity or None, target yaw or None) for this mode."""
@@ -496,7 +576,7 @@ class SimVehicle:
         if self.mode == "LAND":
             return None, np.array([0.0, 0.0, c.land_speed_m_s]), None
         if self.mode == "RTL":
-            rtl_alt = max(-self._hold[2], c.takeoff_altitude_m)
+            rtl_alt = max(-self._hold[2], c.mis_takeoff_alt_m)
             if self._rtl_phase == 0:
                 target = np.array([self._hold[0], self._hold[1], -rtl_alt])
             else:
@@ -520,20 +600,24 @@ class SimVehicle:
             last = self._sp_times[-1] if self._sp_times else -math.inf
             if now - last > c.offboard_loss_timeout_s:
                 self._text(mavlink.MAV_SEVERITY_CRITICAL, "Failsafe: offboard lost, holding")
-                self._set_mode("HOLD", reason="offboard_loss")
+                self._set_mode(c.offboard_loss_mode, reason="offboard_loss")
         if not self.armed:  # motors off: on the ground (a disarm in the air drops it)
             self.velocity[:] = 0.0
             self.position[2] = 0.0
             return
         target, v_target, yaw_target = self._targets(now)
+        inertia = not c.lenient and c.velocity_time_constant_s > 0
         if target is not None:
-            v_target = self._approach_velocity(target - self.position)
+            err = target - self.position
+            v_target = c.position_gain * err if inertia else self._approach_velocity(err)
         v_target = v_target.copy()
         h = np.linalg.norm(v_target[:2])
         if h > c.max_speed_m_s:
             v_target[:2] *= c.max_speed_m_s / h
         v_target[2] = np.clip(v_target[2], -c.max_vertical_speed_m_s, c.max_vertical_speed_m_s)
         dv = v_target - self.velocity
+        if inertia:  # first-order velocity loop: the vehicle lags and can overshoot
+            dv *= min(1.0, dt / c.velocity_time_constant_s)
         n = np.linalg.norm(dv)
         if n > c.max_accel_m_s2 * dt:
             dv *= c.max_accel_m_s2 * dt / n
@@ -595,6 +679,11 @@ class SimVehicle:
     def _boot_ms(self, now: float) -> int:
         return int((now - self._boot) * 1000) & 0xFFFFFFFF
 
+    def _extra_heartbeat(self) -> None:
+        """A HEARTBEAT right after a change: only when lenient (autopilots keep their 1 Hz)."""
+        if self.config.lenient:
+            self._send_heartbeat()
+
     def _send_heartbeat(self) -> None:
         c = self.config
         base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mavlink.MAV_MODE_FLAG_STABILIZE_ENABLED
@@ -616,8 +705,11 @@ class SimVehicle:
         return mavlink.MAV_RESULT_ACCEPTED
 
     def _send_home(self) -> None:
-        self._conn.mav.home_position_send(int(_HOME_LAT * 1e7), int(_HOME_LON * 1e7), 0, 0.0, 0.0, 0.0,
+        self._conn.mav.home_position_send(int(_HOME_LAT * 1e7), int(_HOME_LON * 1e7), self._home_mm(), 0.0, 0.0, 0.0,
                                           [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0)
+
+    def _home_mm(self) -> int:
+        return int(round(self.config.home_amsl_m * 1000))
 
     def _telemetry(self, now: float) -> None:
         mav = self._conn.mav
@@ -633,9 +725,9 @@ class SimVehicle:
             self._last["gpos"] = now
             lat = _HOME_LAT + math.degrees(self.position[0] / _EARTH_R)
             lon = _HOME_LON + math.degrees(self.position[1] / (_EARTH_R * math.cos(math.radians(_HOME_LAT))))
-            alt_mm = int(-self.position[2] * 1000)
+            rel_mm = int(-self.position[2] * 1000)
             hdg = int(math.degrees(self.yaw) * 100) % 36000
-            mav.global_position_int_send(t, int(lat * 1e7), int(lon * 1e7), alt_mm, alt_mm,
+            mav.global_position_int_send(t, int(lat * 1e7), int(lon * 1e7), rel_mm + self._home_mm(), rel_mm,
                                          *(int(x * 100) for x in self.velocity), hdg)
         if now - self._last["slow"] >= 0.5:
             self._last["slow"] = now

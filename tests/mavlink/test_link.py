@@ -76,9 +76,7 @@ def test_signing_key_forms():
 def test_setpoint_ramp_respects_speed_limit(make_sim, make_link):
     sim = make_sim()
     link = make_link(sim, max_speed_m_s=2.0, accel_m_s2=4.0)
-    link.start_streaming()
-    time.sleep(0.6)
-    link.set_mode("OFFBOARD")
+    link.enter_offboard(1.2)
     link.arm()
     link.set_goal(np.array([0.0, 0.0, -1.0, 0.0]))
     link.wait_for(lambda s: s.position[2] < -0.95, 4.0, "climb")

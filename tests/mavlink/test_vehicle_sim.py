@@ -7,14 +7,13 @@ import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
 from sb3_worldvln.envs.mavlink import modes
+from sb3_worldvln.envs.mavlink.link import CommandError
 from sb3_worldvln.envs.mavlink.transport import open_connection, read_messages
 from sb3_worldvln.envs.mavlink.vehicle_sim import SimVehicle, SimVehicleConfig
 
 
 def _arm_offboard(link, sim):
-    link.start_streaming()
-    time.sleep(0.6)
-    link.set_mode("OFFBOARD")
+    link.enter_offboard(1.2)
     link.arm()
 
 
@@ -49,16 +48,59 @@ def test_telemetry_messages(make_sim):
     assert seen["EXTENDED_SYS_STATE"].landed_state == mavlink.MAV_LANDED_STATE_ON_GROUND
 
 
-def test_offboard_rejected_without_setpoint_stream(make_sim, make_link):
+def test_offboard_rejected_until_the_stream_ran_over_a_second(make_sim, make_link):
     sim = make_sim()
     link = make_link(sim)
-    result = link.command(mavlink.MAV_CMD_DO_SET_MODE, modes.set_mode_params("px4", "OFFBOARD"))
-    assert result == mavlink.MAV_RESULT_TEMPORARILY_REJECTED
-    assert sim.snapshot()["mode"] == "HOLD"
+    with pytest.raises(CommandError, match="TEMPORARILY_REJECTED.*Switching to Offboard is currently not available"):
+        link.set_mode("OFFBOARD")
     link.start_streaming()
-    time.sleep(0.6)
+    link.wait_for(lambda s: sim.stats.setpoints >= 10, 2.0, "a streamed half second")
+    result = link.command(mavlink.MAV_CMD_DO_SET_MODE, modes.set_mode_params("px4", "OFFBOARD"))
+    assert result == mavlink.MAV_RESULT_TEMPORARILY_REJECTED  # 20 Hz for ~0.5 s: not yet
+    assert sim.snapshot()["mode"] == "HOLD"
+    link.enter_offboard(1.2)
+    assert sim.snapshot()["mode"] == "OFFBOARD"
+
+
+def test_lenient_vehicle_accepts_a_short_stream(make_sim, make_link):
+    sim = make_sim(lenient=True)
+    link = make_link(sim)
+    link.start_streaming()
+    link.wait_for(lambda s: sim.stats.setpoints >= 10, 2.0, "a streamed half second")
     link.set_mode("OFFBOARD")
     assert sim.snapshot()["mode"] == "OFFBOARD"
+
+
+def _heartbeat_gaps(sim, seconds: float, action) -> list[float]:
+    """Times between HEARTBEATs seen on a raw connection while ``action(conn)`` changes the mode."""
+    conn = open_connection(f"udpout://127.0.0.1:{sim.port}", 255, 190)
+    stamps: list[float] = []
+    try:
+        conn.mav.heartbeat_send(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+        deadline, acted = time.monotonic() + seconds, False
+        while time.monotonic() < deadline:
+            for m in read_messages(conn):
+                if m.get_type() == "HEARTBEAT":
+                    stamps.append(time.monotonic())
+            if len(stamps) >= 2 and not acted:
+                action(conn)
+                acted = True
+            time.sleep(0.005)
+    finally:
+        conn.close()
+    return list(np.diff(stamps))
+
+
+@pytest.mark.parametrize("lenient", [False, True])
+def test_heartbeats_1hz_with_no_extra_ones_on_a_change(make_sim, lenient):
+    sim = make_sim(lenient=lenient)
+    gaps = _heartbeat_gaps(sim, 3.5, lambda conn: conn.mav.command_long_send(
+        1, 1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0))
+    assert sim.snapshot()["armed"]
+    if lenient:
+        assert min(gaps) < 0.5  # the extra HEARTBEAT right after arming
+    else:
+        assert len(gaps) >= 2 and min(gaps) > 0.8 and max(gaps) < 1.3, gaps
 
 
 def test_offboard_flight_and_loss_failsafe(make_sim, make_link):
@@ -71,7 +113,7 @@ def test_offboard_flight_and_loss_failsafe(make_sim, make_link):
     link.stop_streaming()
     t0 = time.monotonic()
     link.wait_for(lambda s: s.mode == "HOLD", 3.0, "offboard-loss failsafe")
-    assert time.monotonic() - t0 >= 0.3  # not before the 0.5 s loss timeout
+    assert time.monotonic() - t0 >= 0.8  # not before COM_OF_LOSS_T = 1 s
     assert ("HOLD", "offboard_loss") in sim.stats.mode_history
     assert any("offboard lost" in t for _, _, t in link.statustexts)
 
@@ -94,12 +136,17 @@ def test_body_offset_frame_rejected(make_sim, make_link):
 def test_takeoff_land_and_disarm(make_sim, make_link):
     sim = make_sim()
     link = make_link(sim)
-    assert link.command(mavlink.MAV_CMD_NAV_TAKEOFF, (0, 0, 0, 0, 0, 0, 2.0)) == mavlink.MAV_RESULT_DENIED
+    with pytest.raises(CommandError, match="DENIED.*Takeoff denied: disarmed"):
+        link.command_ok(mavlink.MAV_CMD_NAV_TAKEOFF, (0, 0, 0, 0, 0, 0, 2.0), what="takeoff")
     link.arm()
-    link.command_ok(mavlink.MAV_CMD_NAV_TAKEOFF, (0, 0, 0, float("nan"), 0, 0, 2.0))
-    link.wait_for(lambda s: s.mode == "HOLD" and s.position[2] < -1.8, 5.0, "takeoff done")
+    home = link.wait_for(lambda s: np.isfinite(s.home_altitude_amsl), 2.0, "home").home_altitude_amsl
+    assert home == pytest.approx(488.0)  # GLOBAL_POSITION_INT: AMSL and relative altitude
+    nan = float("nan")
+    link.command_ok(mavlink.MAV_CMD_NAV_TAKEOFF, (0, 0, 0, nan, nan, nan, home + 4.0))  # PX4: AMSL
+    link.wait_for(lambda s: s.mode == "HOLD" and s.position[2] < -3.8, 8.0, "takeoff done")
+    assert link.state.landed_state == mavlink.MAV_LANDED_STATE_IN_AIR
     link.command_ok(mavlink.MAV_CMD_NAV_LAND)
-    link.wait_for(lambda s: not s.armed, 5.0, "landed and disarmed")
+    link.wait_for(lambda s: not s.armed, 8.0, "landed and disarmed")
     assert sim.snapshot()["position"][2] == pytest.approx(0.0, abs=0.05)
 
 
@@ -150,3 +197,38 @@ def test_run_in_foreground_is_bounded():
     sim.run(duration_s=0.2)
     sim.stop()
     assert time.monotonic() - t0 < 1.0
+
+
+def test_px4_takeoff_below_mis_takeoff_alt_climbs_to_it(make_sim, make_link):
+    sim = make_sim(mis_takeoff_alt_m=3.0)
+    link = make_link(sim)
+    link.arm()
+    # a relative 1.5 m sent as param7 (the old bug) reads as far below home AMSL: raised to MIS_TAKEOFF_ALT
+    link.command_ok(mavlink.MAV_CMD_NAV_TAKEOFF, (0, 0, 0, float("nan"), 0, 0, 1.5))
+    link.wait_for(lambda s: s.mode == "HOLD" and s.position[2] < -2.8, 8.0, "takeoff done")
+    assert any("minimum takeoff altitude" in t for _, _, t in link.statustexts)
+
+
+def test_ardupilot_takeoff_altitude_is_relative(make_sim, make_link):
+    sim = make_sim(flavour="ardupilot")
+    link = make_link(sim)
+    link.set_mode("OFFBOARD")
+    link.arm()
+    link.command_ok(mavlink.MAV_CMD_NAV_TAKEOFF, (0, 0, 0, 0, 0, 0, 3.0))
+    link.wait_for(lambda s: s.position[2] < -2.8, 8.0, "guided takeoff")
+    time.sleep(0.5)
+    assert sim.snapshot()["position"][2] == pytest.approx(-3.0, abs=0.2) and link.state.mode == "OFFBOARD"
+
+
+def test_offline_steps_show_inertia_overshoot():
+    sim = SimVehicle(SimVehicleConfig(max_speed_m_s=4.0, max_accel_m_s2=4.0))
+    try:
+        sim.armed, sim.mode, sim.position[:] = True, "OFFBOARD", (0.0, 0.0, -2.0)
+        dt, peak = 0.02, 0.0
+        for i in range(400):
+            sim.step_offline(dt, i * dt, setpoint=np.array([3.0, 0.0, -2.0, 0.0]))
+            peak = max(peak, sim.position[0])
+        assert 3.0 < peak < 3.3 and abs(sim.position[0] - 3.0) < 0.02  # lags, overshoots a little, settles
+        assert sim.mode == "OFFBOARD"
+    finally:
+        sim.stop()
