@@ -96,9 +96,10 @@ def test_command_without_ack_raises_after_retries(make_sim, make_link):
     link = make_link(sim, command_timeout_s=0.1, command_retries=2)
     sim.drop_link(5.0)
     t0 = time.monotonic()
-    with pytest.raises(CommandError, match="3 attempts"):
+    with pytest.raises(CommandError, match="3 attempts") as err:
         link.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, (1.0,))
     assert time.monotonic() - t0 < 0.6
+    assert "signing" not in str(err.value)  # nothing here suggests a signing mismatch
 
 
 def test_signed_link_flies(make_sim, make_link):
@@ -112,7 +113,7 @@ def test_signed_link_flies(make_sim, make_link):
 def test_unsigned_client_changes_nothing(make_sim, make_link):
     sim = make_sim(signing_key=KEY_A, require_signing=True)
     link = make_link(sim)  # no key: it can read the signed telemetry but its packets are dropped
-    with pytest.raises(CommandError):
+    with pytest.raises(CommandError, match="no COMMAND_ACK.*signs its packets.*no signing key"):
         link.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, (1.0,), timeout_s=0.2, retries=2)
     link.start_streaming()
     time.sleep(0.5)

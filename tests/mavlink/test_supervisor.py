@@ -95,7 +95,8 @@ def test_battery_floor_lands(make_sim, make_link):
 
 
 def test_escalation_hold_then_autopilot_hold(make_sim, make_link):
-    sim, link, sup = _flying(make_sim, make_link, escalate_after_s=0.3, max_position_age_s=0.1)
-    sim.drop_link(0.8)  # lost for 0.8 s: level 1, then 2 while still lost, Hold requested on return
-    link.wait_for(lambda s: s.mode == "HOLD", 3.0, "escalated to autopilot Hold")
+    sim, link, sup = _flying(make_sim, make_link, escalate_after_s=0.4, max_position_age_s=0.1)
+    sim.drop_link(0.6)  # lost for 0.6 s: level 1 at 0.1 s, then 2 at 0.5 s while still lost
+    # the Hold request is repeated each second until a (1 Hz) HEARTBEAT shows it
+    link.wait_for(lambda s: s.mode == "HOLD", 4.0, "escalated to autopilot Hold")
     assert sup.level >= Level.AUTOPILOT_HOLD
