@@ -166,13 +166,13 @@ class SetpointRamp:
         """Move the setpoint ``dt`` seconds toward ``goal``; returns a copy of it."""
         sp = self.setpoint
         delta = goal[:3] - sp[:3]
-        d = float(np.linalg.norm(delta))
+        d = math.sqrt(float(delta @ delta))
         self.speed = min(self.max_speed, self.speed + self.accel * dt, math.sqrt(2 * self.accel * d))
         if d > 1e-9:
             sp[:3] += delta / d * min(d, self.speed * dt)
         dyaw = math.remainder(goal[3] - sp[3], 2 * math.pi)
         step = self.yaw_rate * dt
-        sp[3] = math.remainder(sp[3] + float(np.clip(dyaw, -step, step)), 2 * math.pi)
+        sp[3] = math.remainder(sp[3] + min(max(dyaw, -step), step), 2 * math.pi)
         return sp.copy()
 
 

@@ -61,6 +61,19 @@ class Geofence:
         return (self.north_range[0] + margin <= n <= self.north_range[1] - margin
                 and self.east_range[0] + margin <= e <= self.east_range[1] - margin)
 
+    def margin(self, ned: np.ndarray) -> float:
+        """Signed distance from the point (north, east, down) to the fence's boundary, metres: positive
+        inside, negative outside (the breach depth)."""
+        n, e, d = (float(v) for v in ned[:3])
+        alt = -d
+        vertical = min(alt - self.min_altitude_m, self.max_altitude_m - alt)
+        if self.kind == "cylinder":
+            horizontal = self.radius_m - math.hypot(n - self.center_ne[0], e - self.center_ne[1])
+        else:
+            horizontal = min(n - self.north_range[0], self.north_range[1] - n,
+                             e - self.east_range[0], self.east_range[1] - e)
+        return min(vertical, horizontal)
+
     def clip(self, ned: np.ndarray) -> np.ndarray:
         """The nearest point to (north, east, down) inside the fence shrunk by ``margin_m``."""
         out = np.array(ned[:3], dtype=np.float64)

@@ -611,14 +611,15 @@ class SimVehicle:
             err = target - self.position
             v_target = c.position_gain * err if inertia else self._approach_velocity(err)
         v_target = v_target.copy()
-        h = np.linalg.norm(v_target[:2])
+        # scalar math: this runs every physics step, thousands of times a second offline
+        h = math.hypot(v_target[0], v_target[1])
         if h > c.max_speed_m_s:
             v_target[:2] *= c.max_speed_m_s / h
-        v_target[2] = np.clip(v_target[2], -c.max_vertical_speed_m_s, c.max_vertical_speed_m_s)
+        v_target[2] = min(max(v_target[2], -c.max_vertical_speed_m_s), c.max_vertical_speed_m_s)
         dv = v_target - self.velocity
         if inertia:  # first-order velocity loop: the vehicle lags and can overshoot
             dv *= min(1.0, dt / c.velocity_time_constant_s)
-        n = np.linalg.norm(dv)
+        n = math.sqrt(float(dv @ dv))
         if n > c.max_accel_m_s2 * dt:
             dv *= c.max_accel_m_s2 * dt / n
         self.velocity += dv
@@ -629,10 +630,10 @@ class SimVehicle:
             self.velocity[:2] = 0.0
         max_rate = math.radians(c.max_yaw_rate_deg_s)
         if yaw_target is None and self.mode == "OFFBOARD" and self._sp_yaw_rate is not None:
-            self.yaw_rate = float(np.clip(self._sp_yaw_rate, -max_rate, max_rate))
+            self.yaw_rate = min(max(float(self._sp_yaw_rate), -max_rate), max_rate)
         elif yaw_target is not None:
             err = math.remainder(yaw_target - self.yaw, 2 * math.pi)
-            self.yaw_rate = float(np.clip(3.0 * err, -max_rate, max_rate))
+            self.yaw_rate = min(max(3.0 * err, -max_rate), max_rate)
         else:
             self.yaw_rate = 0.0
         self.yaw = math.remainder(self.yaw + self.yaw_rate * dt, 2 * math.pi)
@@ -664,7 +665,7 @@ class SimVehicle:
 
     def _check_fence(self) -> None:
         c = self.config
-        horizontal = float(np.linalg.norm(self.position[:2]))
+        horizontal = math.hypot(self.position[0], self.position[1])
         altitude = float(-self.position[2])
         self.stats.max_horizontal_distance_m = max(self.stats.max_horizontal_distance_m, horizontal)
         self.stats.max_altitude_m = max(self.stats.max_altitude_m, altitude)
