@@ -6,8 +6,10 @@ import time
 import cv2
 import numpy as np
 import pytest
+from pymavlink.dialects.v20 import common as mavlink
 
 from sb3_worldvln.envs.mavlink.camera import CameraError, OpenCVCamera, SimulatedCamera
+from sb3_worldvln.envs.mavlink.link import CommandError
 from sb3_worldvln.envs.mavlink.safety import Geofence, SafetyConfig
 from sb3_worldvln.envs.mavlink.vec_env import MAVLinkEnvConfig, MAVLinkVecEnv, OperatorRequired, VehicleParked
 
@@ -24,10 +26,10 @@ class PoseColourRenderer:
         return frame
 
 
-def _env(sim, tmp_path, *, renderer=None, scene=None, go_ahead=True, **kw):
+def _env(sim, tmp_path, *, renderer=None, scene=None, go_ahead=True, port=None, **kw):
     safety = kw.pop("safety", SafetyConfig(allow_arming=True, max_speed_m_s=3.0, max_accel_m_s2=6.0,
                                            max_yaw_rate_deg_s=180.0))
-    cfg = MAVLinkEnvConfig(connect=[f"udpout://127.0.0.1:{sim.port}"], height=32, width=32,
+    cfg = MAVLinkEnvConfig(connect=[f"udpout://127.0.0.1:{port or sim.port}"], height=32, width=32,
                            segment_len=kw.pop("segment_len", 4), context_frames=kw.pop("context_frames", 3),
                            max_segments=kw.pop("max_segments", 4), log_dir=str(tmp_path / "logs"), safety=safety,
                            instruction="fly forward 2 meters", **kw)
@@ -118,8 +120,10 @@ def test_adversarial_actions_closed_loop(make_sim, tmp_path):
         env.reset()
         with pytest.raises(ValueError, match="shape"):
             env.step(np.zeros((1, 3, 4), np.float32))
-        bad = [np.full((1, 4, 4), np.nan, np.float32), np.full((1, 4, 4), np.inf, np.float32),
-               np.full((1, 4, 4), 1e9, np.float32), np.full((1, 4, 4), -1e9, np.float32)]
+        for value in (np.nan, np.inf, -np.inf):
+            with pytest.raises(ValueError, match="finite"):
+                env.step(np.full((1, 4, 4), value, np.float32))
+        bad = [np.full((1, 4, 4), 1e9, np.float32), np.full((1, 4, 4), -1e9, np.float32)]  # clipped to +-1
         for i in range(6):
             a = bad[i] if i < len(bad) else np.tile([1.0, rng.uniform(-1, 1), rng.choice([-1, 1]), 0.3],
                                                     (1, 4, 1)).astype(np.float32)
@@ -269,5 +273,77 @@ def test_trained_policy_flies_a_closed_loop_episode(make_sim, tmp_path):
         assert dones[0] and infos[0]["end_reason"] in ("stop", "max_segments")
         assert infos[0]["terminal_observation"]["frames"].std() > 5  # real rendered frames came back
         assert sim.stats.fence_breaches == 0
+    finally:
+        env.close()
+
+
+@pytest.mark.parametrize("flavour", ["px4", "ardupilot"])
+def test_first_reset_succeeds_first_try_after_the_takeoff_finished(make_sim, make_tap, tmp_path, flavour):
+    """Against the documented-behaviour vehicle (OFFBOARD after > 1 s of stream, 1 Hz heartbeats, AMSL
+    takeoff on PX4): a fresh env's first reset works, at the asked altitude, and the stream starts only
+    once the takeoff has finished."""
+    sim = make_sim(flavour=flavour)
+    tap = make_tap(sim)
+    env = _env(sim, tmp_path, port=tap.port, takeoff_altitude_m=4.0)
+    try:
+        env.reset()
+        snap = sim.snapshot()
+        assert snap["mode"] == "OFFBOARD" and snap["armed"]
+        assert snap["position"][2] == pytest.approx(-4.0, abs=0.3)  # above PX4's MIS_TAKEOFF_ALT of 2.5 m
+        takeoffs = [m for _, m in tap.sent("COMMAND_LONG") if m.command == mavlink.MAV_CMD_NAV_TAKEOFF]
+        asked = 488.0 + 4.0 if flavour == "px4" else 4.0  # PX4: home AMSL + height; ArduPilot: relative
+        assert len(takeoffs) == 1 and takeoffs[0].param7 == pytest.approx(asked)
+        setpoints = tap.sent("SET_POSITION_TARGET_LOCAL_NED")
+        assert setpoints[0][1].z < -3.7  # the first setpoint went out at the takeoff altitude, not mid-climb
+        if flavour == "px4":
+            offboard = [t for t, m in tap.sent("COMMAND_LONG") if m.command == mavlink.MAV_CMD_DO_SET_MODE]
+            assert offboard[0] - setpoints[0][0] > 1.0  # asked only after more than a second of stream
+    finally:
+        env.close()
+
+
+def test_non_finite_actions_raise_and_put_nothing_new_on_the_wire(make_sim, make_tap, tmp_path):
+    sim = make_sim()
+    tap = make_tap(sim)
+    env = _env(sim, tmp_path, port=tap.port)
+    try:
+        env.reset()
+        env.step(_forward())
+        hold = env.vehicles[0].link.goal
+
+        def settled(_):
+            sps = tap.sent("SET_POSITION_TARGET_LOCAL_NED")
+            return bool(sps) and np.allclose([sps[-1][1].x, sps[-1][1].y, sps[-1][1].z], hold[:3], atol=1e-4)
+        env.vehicles[0].link.wait_for(settled, 3.0, "the stream to reach the goal")
+        t0 = time.monotonic()
+        bad = _forward()
+        bad[0, 2, 1] = np.inf
+        with pytest.raises(ValueError, match=r"actions\[0, 2, 1\] = inf.*finite"):
+            env.step(bad)
+        bad = _forward()
+        bad[0, 0, 3] = np.nan
+        with pytest.raises(ValueError, match=r"actions\[0, 0, 3\] = nan"):
+            env.step(bad)
+        with pytest.raises(ValueError, match=r"actions\[0, 0, 0\] = -inf"):
+            env.step(np.full((1, 4, 4), -np.inf, np.float32))
+        time.sleep(0.6)
+        after = tap.sent("SET_POSITION_TARGET_LOCAL_NED", since=t0)
+        assert len(after) >= 8  # the hold setpoint kept streaming (20 Hz)
+        for _, m in after:
+            np.testing.assert_allclose([m.x, m.y, m.z, m.yaw], hold, atol=1e-4)
+        assert tap.sent("COMMAND_LONG", since=t0) == []
+        _, _, dones, _ = env.step(_forward())  # the env still flies
+        assert not dones[0]
+    finally:
+        env.close()
+
+
+def test_one_sided_signing_error_names_signing(make_sim, tmp_path):
+    sim = make_sim(signing_key="correct horse battery staple", require_signing=True)
+    env = _env(sim, tmp_path)  # no key here
+    try:
+        with pytest.raises(CommandError, match="signs its packets.*no signing key"):
+            env.reset()
+        assert not sim.snapshot()["armed"]
     finally:
         env.close()
