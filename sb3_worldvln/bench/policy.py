@@ -4,11 +4,19 @@ A decision segment is one call of the policy on a batch of observations: tokeniz
 encode the instruction, build the world model's cached context, predict the next clip scale by scale
 and decode the (K, A) action. Observations are random, with the simulator's default spaces (64x64,
 T_ctx = 9, K = 8, A = 4, L = 48), so no env is needed.
+
+``--compete N`` also measures each case beside N CPU-bound processes (a busy companion computer) and
+records ``ms_per_segment_competing`` next to the idle ``ms_per_segment``; with ``--threads 0 1`` both
+torch's default thread pool and one thread are measured in the same run. A pool larger than the free
+cores multiplies the decision time under load, which is why ``fly`` runs the policy on one thread.
 """
 
 from __future__ import annotations
 
 import argparse
+import multiprocessing as mp
+from collections.abc import Iterator
+from contextlib import contextmanager
 
 import numpy as np
 import torch
@@ -30,7 +38,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--context-frames", type=int, default=8, help="recent frames after the first")
     parser.add_argument("--latent-sampling", action="store_true", help="sample latent tokens (GRPO mode)")
     parser.add_argument("--stochastic", action="store_true", help="sample actions (default: deterministic)")
-    parser.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
+    parser.add_argument("--threads", type=int, nargs="+", default=[0],
+                        help="torch thread counts to measure, one after the other (0: torch's default)")
+    parser.add_argument("--compete", type=int, default=0, metavar="N",
+                        help="also measure beside N CPU-bound competing processes (default 0: idle only)")
     parser.add_argument("--min-time", type=float, default=1.0, help="seconds per timed repeat")
     parser.add_argument("--device", default="cpu")
 
@@ -65,9 +76,34 @@ def measure(policy: WorldVLNPolicy, batch: int, deterministic: bool, min_time: f
             "ms_per_call": 1000.0 * batch / rate}
 
 
+def _burn(stop) -> None:
+    """A competing process: pure CPU work until ``stop`` is set."""
+    while not stop.is_set():
+        sum(i * i for i in range(10_000))
+
+
+@contextmanager
+def competing(n: int) -> Iterator[None]:
+    """Run ``n`` CPU-bound processes for the duration of the block (none for n = 0); always stopped."""
+    ctx = mp.get_context("spawn")
+    stop = ctx.Event()
+    procs = [ctx.Process(target=_burn, args=(stop,), daemon=True) for _ in range(n)]
+    for proc in procs:
+        proc.start()
+    try:
+        yield
+    finally:
+        stop.set()
+        for proc in procs:
+            proc.join(timeout=5.0)
+            if proc.is_alive():
+                proc.terminate()
+
+
 def run(args: argparse.Namespace) -> int:
-    if args.threads:
-        torch.set_num_threads(args.threads)
+    if args.compete < 0 or any(t < 0 for t in args.threads):
+        raise SystemExit(f"--compete {args.compete} and --threads {args.threads} must be >= 0")
+    default_threads = torch.get_num_threads()
     obs_space, action_space = spaces_for(*args.resolution, args.segment_len, args.context_frames)
     records = []
     for preset in args.presets:
@@ -76,15 +112,27 @@ def run(args: argparse.Namespace) -> int:
                                 latent_sampling=args.latent_sampling, **dict(args.model)).to(args.device)
         policy.set_training_mode(False)
         params = sum(p.numel() for p in policy.parameters())
-        for batch in args.batches:
-            record = {"preset": preset, "params": params, "threads": torch.get_num_threads(),
-                      "device": args.device, "latent_sampling": bool(args.latent_sampling),
-                      "model_overrides": dict(args.model)}
-            record.update(measure(policy, batch, not args.stochastic, args.min_time, args.device))
-            records.append(record)
-            print_table([record], ["preset", "batch", "ms_per_segment", "ms_per_call", "segments_per_s"])
+        for threads in args.threads:
+            torch.set_num_threads(threads or default_threads)
+            for batch in args.batches:
+                record = {"preset": preset, "params": params, "threads": torch.get_num_threads(),
+                          "device": args.device, "latent_sampling": bool(args.latent_sampling),
+                          "model_overrides": dict(args.model)}
+                record.update(measure(policy, batch, not args.stochastic, args.min_time, args.device))
+                if args.compete:
+                    with competing(args.compete):
+                        loaded = measure(policy, batch, not args.stochastic, args.min_time, args.device)
+                    record.update(competing_processes=args.compete,
+                                  ms_per_segment_competing=loaded["ms_per_segment"])
+                records.append(record)
+                print_table([record], columns(args))
+    torch.set_num_threads(default_threads)
     print()
-    print_table(records, ["preset", "params", "batch", "ms_per_segment", "ms_per_call", "segments_per_s",
-                          "threads"])
+    print_table(records, ["params", *columns(args)])
     write_json(args.json, records)
     return 0
+
+
+def columns(args: argparse.Namespace) -> list[str]:
+    extra = ["ms_per_segment_competing"] if args.compete else []
+    return ["preset", "threads", "batch", "ms_per_segment", *extra, "ms_per_call", "segments_per_s"]

@@ -25,3 +25,13 @@ def test_policy_bench_rejects_a_bad_override_by_name(capsys):
     with pytest.raises(SystemExit):
         main(["bench", "policy", "--model", "frame_stem=16"])
     assert "'frame_stem' is not a WorldVLNConfig field" in capsys.readouterr().err
+
+
+def test_policy_bench_measures_beside_competing_processes(tmp_path, one_thread):
+    out = tmp_path / "compete.json"
+    assert main(["bench", "policy", "--presets", "tiny", "--batches", "1", "--resolution", "32", "32",
+                 "--min-time", "0.05", "--threads", "1", "2", "--compete", "1", "--json", str(out)]) == 0
+    records = json.loads(out.read_text())
+    assert [r["threads"] for r in records] == [1, 2]
+    for r in records:
+        assert r["competing_processes"] == 1 and r["ms_per_segment_competing"] > 0 and r["ms_per_segment"] > 0
