@@ -4,7 +4,8 @@ Modules, one job each: :mod:`.transport` (URIs, MAVLink 2 connections, signing k
 (PX4 / ArduPilot mode numbers), :mod:`.geometry` (body-frame segments -> LOCAL_NED targets),
 :mod:`.link` (one I/O thread per vehicle), :mod:`.safety` (limits, clamps, fence guard),
 :mod:`.supervisor` (monitoring and escalating responses), :mod:`.camera`, :mod:`.flight_log`,
-:mod:`.vec_env` (:class:`MAVLinkVecEnv`), :mod:`.vehicle_sim` (a PX4-style simulated vehicle).
+:mod:`.vec_env` (:class:`MAVLinkVecEnv`), :mod:`.vehicle_sim` (a simulated vehicle following PX4's and
+ArduPilot's documented behaviour), :mod:`.offline` (segments flown in simulated time).
 """
 
 from sb3_worldvln.envs.mavlink.camera import CameraError, OpenCVCamera, SimulatedCamera
