@@ -347,3 +347,19 @@ def test_one_sided_signing_error_names_signing(make_sim, tmp_path):
         assert not sim.snapshot()["armed"]
     finally:
         env.close()
+
+
+def test_offboard_refusal_quotes_the_vehicle_and_the_bounded_retry_recovers(make_sim, tmp_path):
+    sim = make_sim()
+    env = _env(sim, tmp_path, offboard_prestream_s=0.0, offboard_retries=0)  # asks at once, once
+    try:
+        with pytest.raises(CommandError, match="TEMPORARILY_REJECTED.*Switching to Offboard is currently not"):
+            env.reset()
+    finally:
+        env.close()
+    env = _env(sim, tmp_path, offboard_prestream_s=0.0, offboard_retries=4)  # 0.5 s apart: > 1 s of stream
+    try:
+        env.reset()
+        assert sim.snapshot()["mode"] == "OFFBOARD"
+    finally:
+        env.close()
