@@ -32,11 +32,18 @@ def model_32(tmp_path_factory):
 
 
 def test_dry_run_flies_a_model_trained_at_32x32(model_32, tmp_path, capsys):
-    code = main(["fly", "--dry-run", "--model", model_32, "--instruction", "fly forward 3 meters",
-                 "--max-segments", "1", "--log-dir", str(tmp_path / "logs")])
+    import torch
+
+    before = torch.get_num_threads()
+    try:
+        code = main(["fly", "--dry-run", "--model", model_32, "--instruction", "fly forward 3 meters",
+                     "--max-segments", "1", "--threads", "2", "--log-dir", str(tmp_path / "logs")])
+        assert torch.get_num_threads() == 2  # the policy ran on the threads asked for
+    finally:
+        torch.set_num_threads(before)
     out = capsys.readouterr().out
     assert code == 0, out
-    assert "model: 32x32 frames, 8 context frames, K=8" in out and "1 torch thread(s)" in out
+    assert "model: 32x32 frames, 8 context frames, K=8" in out and "2 torch thread(s)" in out
     assert "episode 0 ended" in out
 
 
