@@ -104,8 +104,11 @@ def run(args: argparse.Namespace) -> int:
         return 2
     if fixed:
         print(f"model: {fixed['height']}x{fixed['width']} frames, {fixed['context_frames']} context frames, "
-              f"K={fixed['segment_len']}, instructions of {fixed['instruction_len']} tokens (from its spaces); "
-              f"{args.threads} torch thread(s)")
+              f"K={fixed['segment_len']}, instructions of {fixed['instruction_len']} {fixed['tokenizer']} tokens "
+              f"(from its spaces); {args.threads} torch thread(s)")
+        from sb3_worldvln.vocabulary import warn_unknown_words
+
+        warn_unknown_words(model, [args.instruction], "--instruction")
     return _fly(args, model, fixed)
 
 

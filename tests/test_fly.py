@@ -47,6 +47,23 @@ def test_dry_run_flies_a_model_trained_at_32x32(model_32, tmp_path, capsys):
     assert "episode 0 ended" in out
 
 
+def test_dry_run_flies_a_glove_model_on_its_own_ids_and_names_unknown_words(tmp_path, capsys):
+    from stable_baselines3 import PPO
+
+    from sb3_worldvln.envs.vec_env import AerialVLNVecEnv
+    from sb3_worldvln.policy import WorldVLNPolicy
+
+    env = AerialVLNVecEnv(2, height=32, width=32, context_frames=4, segment_len=4, tokenizer="glove")
+    path = tmp_path / "glove.zip"
+    PPO(WorldVLNPolicy, env, n_steps=2, batch_size=4, n_epochs=1, policy_kwargs={"preset": "tiny"}).learn(4).save(path)
+    code = main(["fly", "--dry-run", "--model", str(path), "--instruction", "glide forward 3 metres, zorblax",
+                 "--max-segments", "1", "--log-dir", str(tmp_path / "logs")])
+    out, err = capsys.readouterr()
+    assert code == 0, out
+    assert "instructions of 48 glove-v1 tokens" in out and "episode 0 ended" in out
+    assert "does not know these words of --instruction: zorblax (tokenizer glove-v1)" in err
+
+
 def test_what_fly_cannot_match_is_one_line(monkeypatch, capsys):
     odd = SimpleNamespace(
         observation_space=spaces.Dict(frames=spaces.Box(0, 255, (9, 32, 32, 3), np.uint8),

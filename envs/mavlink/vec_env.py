@@ -8,7 +8,7 @@ key              space                                content
 ===============  ===================================  ==========================================
 ``frames``       Box(0, 255, (1 + C, H, W, 3), uint8)  first frame of the episode, then the C most
                                                       recent camera frames, oldest first
-``instruction``  Box(0, V - 1, (L,), int64)           ``text.tokenize(instruction, L, V)``
+``instruction``  Box(0, V - 1, (L,), int64)           ``text.tokenize(instruction, L, V, tokenizer)``
 ``state``        Box(-inf, inf, (6,), float32)        position relative to the episode start in the
                                                       start heading's frame, sin/cos relative yaw,
                                                       segment index / max_segments (from telemetry)
@@ -452,7 +452,7 @@ class MAVLinkVecEnv(VecEnv):
             if v.first_frame is not None:
                 frames[i, 0] = v.first_frame
                 frames[i, 1:] = np.stack(v.history[-c.context_frames:])
-            instr[i] = tokenize(v.instruction, c.instruction_len, c.vocab_size)
+            instr[i] = tokenize(v.instruction, c.instruction_len, c.vocab_size, c.tokenizer)
             pose = v.pose_enu()
             state[i] = relative_state(pose if pose is not None else v.goal_enu, v.start_enu,
                                       v.segment / c.max_segments)
