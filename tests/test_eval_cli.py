@@ -4,7 +4,6 @@ import json
 
 import numpy as np
 import pytest
-import torch
 
 from sb3_worldvln.checkpoints import load_model
 from sb3_worldvln.cli import main
@@ -14,13 +13,7 @@ ENV = dict(height=32, width=32, context_frames=4, segment_len=4, max_segments=2)
 KEYS = {"suite", "split", "instructions", "episodes", "sr", "sr_1m", "ne", "ndtw", "classes", "per_seed"}
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    # The machine is shared; one intra-op thread avoids oversubscription stalls.
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def _eval(tmp_path, *argv: str) -> tuple[int, dict | None]:

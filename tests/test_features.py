@@ -8,13 +8,7 @@ from test_policy import FakeWorldVLNEnv, _obs_batch
 
 from sb3_worldvln.features import WorldVLNExtractor, config_for_spaces
 
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def test_config_is_sized_by_the_spaces():

@@ -1,18 +1,11 @@
 import imageio.v2 as imageio
 import numpy as np
 import pytest
-import torch
 
 from sb3_worldvln.imagine import add_arguments, gif_frames, run, strip_image
 from sb3_worldvln.sft import build_model
 
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def test_strip_puts_real_frames_above_imagined_ones():

@@ -4,7 +4,6 @@ a user's file it does not know, and compare passes the tokenizer to every env.""
 import json
 
 import pytest
-import torch
 from stable_baselines3 import PPO
 
 from sb3_worldvln.cli import main
@@ -16,12 +15,7 @@ from sb3_worldvln.policy import WorldVLNPolicy
 ENV = dict(height=32, width=32, context_frames=4, segment_len=4, max_segments=2)
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def test_eval_rebuilds_the_glove_env_and_names_unknown_words(tmp_path, capsys):

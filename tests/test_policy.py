@@ -12,14 +12,7 @@ from sb3_worldvln.distributions import BinnedCategoricalDistribution
 from sb3_worldvln.model.action_decoder import bin_centers, calibrated_expected_action
 from sb3_worldvln.policy import WorldVLNPolicy
 
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    # The test machine is shared by several jobs; one intra-op thread avoids oversubscription stalls.
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 class FakeWorldVLNEnv(gym.Env):

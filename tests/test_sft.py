@@ -25,12 +25,7 @@ from sb3_worldvln.sft.train import CHECKPOINT, MODEL_ZIP, TOKENIZER_ZIP, raw_pat
 ENV = dict(height=32, width=32)
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 @pytest.fixture(scope="module")

@@ -12,12 +12,7 @@ from sb3_worldvln.sft.language import CATEGORIES, IGNORE, MAX_STEPS, NUMBER_SCAL
 ENV = dict(height=16, width=16, context_frames=4, segment_len=4, max_segments=6)
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def _find(suite, category):

@@ -16,13 +16,7 @@ ENV = dict(height=32, width=32, context_frames=4, segment_len=4, max_segments=2)
 FAST = dict(n_steps=2, batch_size=8, n_epochs=1, learning_rate=1e-3, seed=0)
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    # The machine is shared; one intra-op thread avoids oversubscription stalls.
-    threads = th.get_num_threads()
-    th.set_num_threads(1)
-    yield
-    th.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def _params(module: th.nn.Module) -> dict[str, th.Tensor]:
