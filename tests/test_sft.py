@@ -224,18 +224,24 @@ def test_demo_goals_point_at_each_episodes_last_reference_pose(demos):
     np.testing.assert_allclose(goals[first[0]], expected[0], atol=1e-5)  # the start pose is the origin
 
 
+def _losses_before_and_after(trainer: Trainer, index: np.ndarray, steps: int) -> tuple[dict, dict]:
+    """Main-phase losses on one batch before and after ``steps`` main steps on it."""
+    with torch.no_grad():
+        before = {k: float(v) for k, v in trainer.main_losses(index).items()}
+    for _ in range(steps):
+        trainer.main_step(index)
+    with torch.no_grad():
+        after = {k: float(v) for k, v in trainer.main_losses(index).items()}
+    return before, after
+
+
 def test_goal_loss_trains_its_head_and_stays_out_of_the_policy(demos, tmp_path):
     torch.manual_seed(0)
     trainer = Trainer(DemoData(demos), tmp_path, _config(lr=3e-3, goal_weight=1.0, max_steps=dict(tokenizer=2, main=0)),
                       progress=False)
     trainer.run()
     index = np.arange(8)
-    with torch.no_grad():
-        before = {k: float(v) for k, v in trainer.main_losses(index).items()}
-    for _ in range(20):
-        trainer.main_step(index)
-    with torch.no_grad():
-        after = {k: float(v) for k, v in trainer.main_losses(index).items()}
+    before, after = _losses_before_and_after(trainer, index, 20)
     assert after["goal"] < 0.5 * before["goal"]
     assert before["loss"] == pytest.approx(before["wm"] + before["act"] + before["goal"], rel=1e-5)
     assert not any("goal" in name for name in trainer.policy.state_dict())
@@ -247,6 +253,24 @@ def test_goal_loss_trains_its_head_and_stays_out_of_the_policy(demos, tmp_path):
     plain = Trainer(DemoData(demos), tmp_path / "plain", _config(max_steps=dict(tokenizer=2, main=0)), progress=False)
     plain.run()
     assert plain.goal_head is None and "goal" not in plain.main_losses(index)
+
+
+def test_language_loss_trains_its_head_and_the_text_encoder_and_stays_out_of_the_policy(demos, tmp_path):
+    config = dict(lr=3e-3, language_weight=1.0)
+    torch.manual_seed(0)
+    trainer = Trainer(DemoData(demos), tmp_path, _config(max_steps=dict(tokenizer=2, main=0), **config), progress=False)
+    trainer.run()
+    encoder_before = [p.detach().clone() for p in trainer.text_encoder.parameters()]
+    before, after = _losses_before_and_after(trainer, np.arange(8), 25)
+    assert after["language"] < 0.5 * before["language"]
+    assert before["loss"] == pytest.approx(before["wm"] + before["act"] + before["language"], rel=1e-5)
+    assert any(not torch.equal(a, b) for a, b in zip(encoder_before, trainer.text_encoder.parameters()))
+    assert not any("language" in name for name in trainer.policy.state_dict())
+    trainer.save_checkpoint()
+    again = Trainer(DemoData(demos), tmp_path, _config(**config), progress=False)
+    assert again.load_checkpoint()
+    for a, b in zip(again.language_head.parameters(), trainer.language_head.parameters()):
+        torch.testing.assert_close(a, b)
 
 
 @pytest.mark.parametrize("frame_stem_downsample", [0, 8])

@@ -1,12 +1,9 @@
 """Stage 1's auxiliary language loss: its labels by hand, and that it trains its head and the text encoder."""
 
-import numpy as np
 import pytest
 import torch
 
 from sb3_worldvln.envs.tasks import make_episode
-from sb3_worldvln.sft import SFTConfig, Trainer, collect_demonstrations
-from sb3_worldvln.sft.data import DemoData
 from sb3_worldvln.sft.language import CATEGORIES, IGNORE, MAX_STEPS, NUMBER_SCALES, LanguageHead, episode_labels
 
 ENV = dict(height=16, width=16, context_frames=4, segment_len=4, max_segments=6)
@@ -56,30 +53,3 @@ def test_language_loss_by_hand_and_perfect_logits_score_zero():
     logits, _ = head(text, mask)
     expected = torch.nn.functional.cross_entropy(logits[0][:, 0], torch.tensor([1, 3]))
     torch.testing.assert_close(head.loss(text, mask, categorical, numbers, has_number), expected)
-
-
-def test_language_loss_trains_its_head_and_stays_out_of_the_policy(tmp_path):
-    demos = tmp_path / "demos"
-    collect_demonstrations("uavflow", demos, 8, n_envs=4, progress=False, **ENV)
-    config = dict(preset="tiny", minutes=30, batch_size=8, teacher=False, lr=3e-3, language_weight=1.0)
-    torch.manual_seed(0)
-    trainer = Trainer(DemoData(demos), tmp_path / "run", SFTConfig(max_steps=dict(tokenizer=2, main=0), **config),
-                      progress=False)
-    trainer.run()
-    index = np.arange(8)
-    with torch.no_grad():
-        before = {k: float(v) for k, v in trainer.main_losses(index).items()}
-    encoder_before = [p.detach().clone() for p in trainer.text_encoder.parameters()]
-    for _ in range(25):
-        trainer.main_step(index)
-    with torch.no_grad():
-        after = {k: float(v) for k, v in trainer.main_losses(index).items()}
-    assert after["language"] < 0.5 * before["language"]
-    assert before["loss"] == pytest.approx(before["wm"] + before["act"] + before["language"], rel=1e-5)
-    assert any(not torch.equal(a, b) for a, b in zip(encoder_before, trainer.text_encoder.parameters()))
-    assert not any("language" in name for name in trainer.policy.state_dict())
-    trainer.save_checkpoint()
-    again = Trainer(DemoData(demos), tmp_path / "run", SFTConfig(**config), progress=False)
-    assert again.load_checkpoint()
-    for a, b in zip(again.language_head.parameters(), trainer.language_head.parameters()):
-        torch.testing.assert_close(a, b)
