@@ -5,6 +5,10 @@ encode the instruction, build the world model's cached context, predict the next
 and decode the (K, A) action. Observations are random, with the simulator's default spaces (64x64,
 T_ctx = 9, K = 8, A = 4, L = 48), so no env is needed.
 
+``ms_text_per_call`` is the instruction encoder's share (the word embedding, hashed-learned or
+GloVe with ``--tokenizer glove``, and the text transformer): it is paid once per distinct instruction
+in stage 1's samples and per segment in a rollout.
+
 ``--compete N`` also measures each case beside N CPU-bound processes (a busy companion computer) and
 records ``ms_per_segment_competing`` next to the idle ``ms_per_segment``; with ``--threads 0 1`` both
 torch's default thread pool and one thread are measured in the same run. A pool larger than the free
@@ -23,6 +27,8 @@ import torch
 from gymnasium import spaces
 
 from sb3_worldvln.bench.common import best_rate, print_table, write_json
+from sb3_worldvln.envs.spaces import InstructionIds
+from sb3_worldvln.envs.text import get_tokenizer
 from sb3_worldvln.model.config import PRESETS
 from sb3_worldvln.policy import WorldVLNPolicy
 from sb3_worldvln.sft_cli import model_override
@@ -44,13 +50,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="also measure beside N CPU-bound competing processes (default 0: idle only)")
     parser.add_argument("--min-time", type=float, default=1.0, help="seconds per timed repeat")
     parser.add_argument("--device", default="cpu")
+    parser.add_argument("--tokenizer", default="hashed", choices=("hashed", "glove"),
+                        help="instruction tokenizer of the spaces: glove gives the policy GloVe vectors")
 
 
-def spaces_for(height: int, width: int, segment_len: int, context_frames: int) -> tuple[spaces.Dict, spaces.Box]:
+def spaces_for(height: int, width: int, segment_len: int, context_frames: int,
+               tokenizer: str = "hashed") -> tuple[spaces.Dict, spaces.Box]:
     """The simulator's default observation and action spaces at the given sizes."""
+    words = get_tokenizer(tokenizer)
     obs = spaces.Dict(
         frames=spaces.Box(0, 255, (1 + context_frames, height, width, 3), np.uint8),
-        instruction=spaces.Box(0, 4095, (48,), np.int64),
+        instruction=InstructionIds(words.vocab_size, 48, words.name),
         state=spaces.Box(-np.inf, np.inf, (6,), np.float32),
     )
     return obs, spaces.Box(-1, 1, (segment_len, 4), np.float32)
@@ -71,9 +81,15 @@ def measure(policy: WorldVLNPolicy, batch: int, deterministic: bool, min_time: f
             torch.cuda.synchronize()
         return batch
 
+    def encode_text() -> int:
+        with torch.no_grad():
+            policy.extractor.text_encoder(obs["instruction"])
+        return batch
+
     rate = best_rate(call, min_time_s=min_time)
+    text_rate = best_rate(encode_text, min_time_s=min_time)
     return {"batch": batch, "segments_per_s": rate, "ms_per_segment": 1000.0 / rate,
-            "ms_per_call": 1000.0 * batch / rate}
+            "ms_per_call": 1000.0 * batch / rate, "ms_text_per_call": 1000.0 * batch / text_rate}
 
 
 def _burn(stop) -> None:
@@ -104,7 +120,7 @@ def run(args: argparse.Namespace) -> int:
     if args.compete < 0 or any(t < 0 for t in args.threads):
         raise SystemExit(f"--compete {args.compete} and --threads {args.threads} must be >= 0")
     default_threads = torch.get_num_threads()
-    obs_space, action_space = spaces_for(*args.resolution, args.segment_len, args.context_frames)
+    obs_space, action_space = spaces_for(*args.resolution, args.segment_len, args.context_frames, args.tokenizer)
     records = []
     for preset in args.presets:
         torch.manual_seed(0)
@@ -117,6 +133,7 @@ def run(args: argparse.Namespace) -> int:
             for batch in args.batches:
                 record = {"preset": preset, "params": params, "threads": torch.get_num_threads(),
                           "device": args.device, "latent_sampling": bool(args.latent_sampling),
+                          "tokenizer": obs_space["instruction"].tokenizer,
                           "model_overrides": dict(args.model)}
                 record.update(measure(policy, batch, not args.stochastic, args.min_time, args.device))
                 if args.compete:
@@ -135,4 +152,5 @@ def run(args: argparse.Namespace) -> int:
 
 def columns(args: argparse.Namespace) -> list[str]:
     extra = ["ms_per_segment_competing"] if args.compete else []
-    return ["preset", "threads", "batch", "ms_per_segment", *extra, "ms_per_call", "segments_per_s"]
+    return ["preset", "tokenizer", "threads", "batch", "ms_per_segment", *extra, "ms_per_call", "ms_text_per_call",
+            "segments_per_s"]

@@ -21,6 +21,15 @@ def test_policy_bench_records_each_preset_and_batch_with_its_overrides(tmp_path,
     assert record["model_overrides"] == {} and record["params"] < records[0]["params"]  # the stem's weights
 
 
+def test_policy_bench_records_the_text_encoders_share_per_tokenizer(tmp_path, one_thread):
+    out = tmp_path / "glove.json"
+    assert main(["bench", "policy", "--presets", "tiny", "--batches", "1", "--resolution", "32", "32",
+                 "--min-time", "0.05", "--tokenizer", "glove", "--json", str(out)]) == 0
+    (record,) = json.loads(out.read_text())
+    assert record["tokenizer"] == "glove-v1"
+    assert 0 < record["ms_text_per_call"] < record["ms_per_call"]
+
+
 def test_policy_bench_rejects_a_bad_override_by_name(capsys):
     with pytest.raises(SystemExit):
         main(["bench", "policy", "--model", "frame_stem=16"])
