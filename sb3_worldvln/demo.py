@@ -5,7 +5,9 @@ short GRPO stage from it and a PPO ``MultiInputPolicy`` baseline with the same e
 budget, evaluates all of them beside the oracle, hover and random baselines on the UAVFlow test split,
 and writes into ``--out``: ``model.zip`` (the final GRPO model: ``GRPO.load`` and ``sb3-worldvln eval``
 read it), ``report.md``, ``results.json``, ``curves.png`` (validation SR against environment
-segments), ``frames.png`` (what the policy sees) and ``trajectories.png`` (top-down paths). It is a
+segments), ``frames.png`` (what the policy sees), ``trajectories.png`` (top-down paths) and
+``language.json`` (the stage-1 and GRPO models' SR on Open-train and held-out phrasings of the same
+test episodes, printed beside their Fixed SR). It is a
 small :mod:`sb3_worldvln.compare` run; ``--full`` runs the full comparison behind docs/comparison.md's
 figures (every method, three seeds) and ``--smoke`` a seconds-long check of the whole pipeline.
 Interrupted runs resume: finished parts in ``--out`` are reused.
@@ -14,6 +16,7 @@ Interrupted runs resume: finished parts in ``--out`` are reused.
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import shutil
 import time
@@ -25,9 +28,10 @@ from sb3_worldvln.compare import METHODS, CompareConfig, Comparison, format_repo
 from sb3_worldvln.envs.aerial_vln import AerialVLNEnv
 from sb3_worldvln.envs.tasks import get_scene
 from sb3_worldvln.envs.topdown import AGENT_RGB, OTHER_RGB, REFERENCE_RGB, draw_topdown
-from sb3_worldvln.io import atomic_write_png
+from sb3_worldvln.io import atomic_write_png, atomic_write_text
 
 SUITES = ("uavflow", "indoor")
+LANGUAGE_STYLES = ("open", "heldout")
 DEMO_METHODS = ("sft", "sft_grpo", "ppo_mlp")
 MODES = {
     # About 6 minutes on a 2-core CPU, peak memory about 1 GB.
@@ -57,14 +61,47 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     start = time.perf_counter()
-    report = Comparison(MODES[args.mode], args.out).run()
+    config = MODES[args.mode]
+    report = Comparison(config, args.out).run()
     grpo = os.path.join(args.out, "runs", "sft_grpo", "seed0", "model.zip")
     shutil.copyfile(grpo, os.path.join(args.out, "model.zip"))
     _write_pictures(args.out)
     print("\n" + format_report(report))
+    print("\n" + format_language(report, language_rows(args.out, config)))
     print(f"\nwrote {args.out}/model.zip, report.md, results.json, curves.png, frames.png, trajectories.png "
           f"in {time.perf_counter() - start:.0f} s")
     return 0
+
+
+def language_rows(out: str, config: CompareConfig) -> dict[str, dict[str, float]]:
+    """Test SR of the demo's stage-1 and GRPO models on the Open-train and held-out phrasings of the
+    same episodes as the report's Fixed table (written to ``language.json``, reused on a rerun): how
+    much of what they learned from Fixed instructions carries over to other wording."""
+    from sb3_worldvln.checkpoints import load_model
+    from sb3_worldvln.envs.spaces import interface_fields
+    from sb3_worldvln.evaluation import SB3Policy, evaluate
+
+    path = os.path.join(out, "language.json")
+    if os.path.exists(path):
+        with open(path) as f:
+            return json.load(f)
+    rows = {}
+    for method in ("sft", "sft_grpo"):
+        model = load_model(os.path.join(out, "runs", method, "seed0", "model.zip"))
+        fields = interface_fields(model.observation_space, model.action_space)
+        rows[method] = {style: evaluate(SB3Policy(model), config.suite, config.eval_split, style,
+                                        episodes=config.eval_episodes, progress=False, **fields).summary()["sr"]
+                        for style in LANGUAGE_STYLES}
+    atomic_write_text(path, json.dumps(rows, indent=2) + "\n")
+    return rows
+
+
+def format_language(report: dict, rows: dict[str, dict[str, float]]) -> str:
+    """One markdown table: each model's SR on Fixed (from ``report``), Open-train and held-out phrasings."""
+    lines = ["| model | Fixed SR % | Open-train SR % | held-out SR % |", "|---|---|---|---|"]
+    for method, sr in rows.items():
+        lines.append(f"| {method} | {report['summary'][method]['sr']:.1f} | {sr['open']:.1f} | {sr['heldout']:.1f} |")
+    return "\n".join(lines)
 
 
 def _write_pictures(out: str, per_suite: int = 3) -> None:

@@ -22,6 +22,9 @@ def test_demo_smoke(tmp_path):
     assert "| WorldVLN SFT + GRPO |" in report and "| oracle (baseline) | 100.0 |" in report
     model = GRPO.load(tmp_path / "model.zip")
     assert model.policy.config.height == 32
+    language = json.loads((tmp_path / "language.json").read_text())
+    assert set(language) == {"sft", "sft_grpo"} and all(set(r) == {"open", "heldout"} for r in language.values())
+    assert all(0 <= sr <= 100 for r in language.values() for sr in r.values())
     for name in ("frames.png", "trajectories.png", "curves.png"):
         img = cv2.imread(str(tmp_path / name))
         assert img is not None and img.std() > 10
