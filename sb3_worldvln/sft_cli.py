@@ -54,6 +54,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="phrasing of the demonstrations' instructions: open = the train phrasings, mixed = "
                              "Fixed or Open per episode, or a file of user templates; the held-out phrasings are "
                              "for evaluation only (default: %(default)s)")
+    parser.add_argument("--tokenizer", choices=("hashed", "glove"), default="hashed",
+                        help="instruction tokenizer of the demonstrations: hashed word ids, or the GloVe "
+                             "vocabulary, whose pretrained vectors the model then reads (default: %(default)s)")
     parser.add_argument("--height", type=int, default=64)
     parser.add_argument("--width", type=int, default=64)
     parser.add_argument("--minutes", type=float, default=10.0, help="training wall-clock budget (all phases)")
@@ -72,6 +75,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--goal-weight", type=float, default=SFTConfig.goal_weight,
                         help="weight of the auxiliary loss that predicts the episode's goal from the current "
                              "pose (privileged, stage 1 only; 0: off)")
+    parser.add_argument("--language-weight", type=float, default=SFTConfig.language_weight,
+                        help="weight of the auxiliary loss that reads each instruction step's class and slots "
+                             "off the text encoder (privileged, stage 1 only; 0: off)")
     parser.add_argument("--decoder-latents", default=SFTConfig.decoder_latents, choices=("gt", "predicted", "both"),
                         help="what the action decoder trains on: ground-truth or the world model's predicted latents")
     parser.add_argument("--no-predicted-grad", action="store_true",
@@ -134,12 +140,14 @@ def run(args: argparse.Namespace) -> int:
     demo_seed = args.seed if args.demo_seed is None else args.demo_seed
     manifest = collect_demonstrations(args.suite, demos, args.episodes, seed=demo_seed, n_envs=args.n_envs,
                                       noise_prob=args.noise_prob, noise_scale=args.noise_scale,
-                                      instructions=args.instructions, height=args.height, width=args.width)
+                                      instructions=args.instructions, height=args.height, width=args.width,
+                                      tokenizer=args.tokenizer)
     print(f"[sft] demonstrations: {manifest['episodes']} episodes, {manifest['samples']} segments in {demos}")
     config = SFTConfig(
         preset=args.preset, model_overrides=overrides, minutes=args.minutes, batch_size=args.batch_size, lr=args.lr,
         lr_schedule=args.lr_schedule, lr_final_ratio=args.lr_final_ratio,
         wm_weight=args.wm_weight, act_weight=args.act_weight, goal_weight=args.goal_weight,
+        language_weight=args.language_weight,
         decoder_latents=args.decoder_latents, predicted_grad=not args.no_predicted_grad, teacher=not args.no_teacher,
         tokenizer_keep_best=not args.tokenizer_last, tokenizer_from=args.tokenizer_from,
         eval_every_minutes=args.eval_every, eval_episodes=args.eval_episodes, final_eval_episodes=args.final_eval,
