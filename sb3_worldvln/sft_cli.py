@@ -11,6 +11,7 @@ import argparse
 import ast
 import os
 
+from sb3_worldvln.errors import UsageError
 from sb3_worldvln.evaluation import SUITE_ALIASES
 
 
@@ -123,19 +124,19 @@ def run(args: argparse.Namespace) -> int:
     try:  # a held-out style or a bad template file must fail before the demonstrations too
         _check_instructions(args.instructions)
     except ValueError as error:
-        raise SystemExit(f"sb3-worldvln sft: error: {error}") from None
+        raise UsageError(str(error)) from None
     overrides = dict(args.model)
     try:  # the demonstrations take minutes: a bad override must fail before them, not after
         model_config = make_config(args.preset, **{"height": args.height, "width": args.width, **overrides})
     except (ValueError, TypeError) as error:
-        raise SystemExit(f"sb3-worldvln sft: error: --model: {error}") from None
+        raise UsageError(f"--model: {error}") from None
     if args.tokenizer_from is not None:  # a zip that does not fit fails before the demonstrations too
         from sb3_worldvln.sft.train import tokenizer_weights
 
         try:
             tokenizer_weights(args.tokenizer_from, model_config)
         except (OSError, ValueError) as error:
-            raise SystemExit(f"sb3-worldvln sft: error: --tokenizer-from: {error}") from None
+            raise UsageError(f"--tokenizer-from: {error}") from None
     demos = args.demos or os.path.join(args.out, "demos")
     demo_seed = args.seed if args.demo_seed is None else args.demo_seed
     manifest = collect_demonstrations(args.suite, demos, args.episodes, seed=demo_seed, n_envs=args.n_envs,

@@ -83,6 +83,15 @@ def test_bench_render_rejects_bad_lists(argv, message, capsys):
     assert message in _error_line(["bench", "render", *argv], capsys)
 
 
+def test_bench_env_rejects_a_zero_env_count(capsys):
+    assert "'0' is not an integer >= 1" in _error_line(["bench", "env", "--n-envs", "0"], capsys)
+
+
+def test_sft_refuses_a_bad_model_override_in_one_line(tmp_path, capsys):
+    line = _error_line(["sft", "--out", str(tmp_path / "run"), "--model", "dead_code_threshold=2"], capsys)
+    assert "--model: dead_code_threshold=2" in line and not (tmp_path / "run").exists()
+
+
 def test_only_usage_errors_are_caught_a_bug_keeps_its_traceback(monkeypatch, capsys):
     import sb3_worldvln.average as command
 

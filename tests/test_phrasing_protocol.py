@@ -180,12 +180,12 @@ def test_training_entry_points_refuse_heldout_and_evaluation_accepts_it(tmp_path
 def test_sft_cli_refuses_heldout_before_collecting(tmp_path, capsys):
     from sb3_worldvln.cli import main
 
-    with pytest.raises(SystemExit, match="--instructions='heldout' " + HELDOUT_REFUSED):
-        main(["sft", "--out", str(tmp_path / "run"), "--instructions", "heldout", "--episodes", "2"])
+    assert main(["sft", "--out", str(tmp_path / "run"), "--instructions", "heldout", "--episodes", "2"]) == 2
+    assert "--instructions='heldout' " + HELDOUT_REFUSED in capsys.readouterr().err
     bad = tmp_path / "bad.yaml"
     bad.write_text("turn: [Face {object}\n")
-    with pytest.raises(SystemExit, match=r"bad\.yaml: not valid YAML: line \d+, column \d+"):
-        main(["sft", "--out", str(tmp_path / "run"), "--instructions", str(bad), "--episodes", "2"])
+    assert main(["sft", "--out", str(tmp_path / "run"), "--instructions", str(bad), "--episodes", "2"]) == 2
+    assert re.search(r"sft: error: .*bad\.yaml: not valid YAML: line \d+, column \d+", capsys.readouterr().err)
     assert not (tmp_path / "run").exists()
 
 

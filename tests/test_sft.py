@@ -385,8 +385,7 @@ def test_tokenizer_from_refuses_a_tokenizer_built_otherwise(demos, tmp_path):
     common = ["sft", "--episodes", "2", "--n-envs", "2", "--height", "32", "--width", "32", "--preset", "tiny",
               "--minutes", "0.01", "--final-eval", "0"]
     for source in (tmp_path / "source" / MODEL_ZIP, tmp_path / "missing.zip"):
-        with pytest.raises(SystemExit, match="--tokenizer-from"):
-            main([*common, "--out", str(tmp_path / "refused"), "--tokenizer-from", str(source)])
+        assert main([*common, "--out", str(tmp_path / "refused"), "--tokenizer-from", str(source)]) == 2
         assert not (tmp_path / "refused").exists()
 
 
@@ -874,8 +873,11 @@ def test_sft_cli_options_reach_the_run_and_bad_model_overrides_fail_before_demos
     common = ["sft", "--suite", "uavflow", "--episodes", "2", "--n-envs", "2", "--height", "32", "--width", "32",
               "--preset", "tiny", "--minutes", "0.01", "--no-teacher", "--final-eval", "0"]
     for bad in ("foo=1", "dead_code_threshold=2", "codebook=per_scale"):
-        with pytest.raises(SystemExit):
-            main([*common, "--out", str(tmp_path / "bad"), "--model", bad])
+        try:  # argparse refuses a malformed override (SystemExit 2), the config an out-of-range one (2)
+            code = main([*common, "--out", str(tmp_path / "bad"), "--model", bad])
+        except SystemExit as exit_:
+            code = exit_.code
+        assert code == 2, bad
         assert not (tmp_path / "bad").exists()  # refused before any demonstration was collected
     out = tmp_path / "run"
     overrides = ["--model", "dead_code_threshold=0", "--model", "codebook='per_scale'"]

@@ -2,11 +2,23 @@
 
 from __future__ import annotations
 
+import argparse
 import json
 import time
 from collections.abc import Callable, Sequence
 
 from sb3_worldvln.io import atomic_write_text
+
+
+def positive_int(text: str) -> int:
+    """argparse type of a count that must be >= 1 (a bad one is argparse's one-line error, exit 2)."""
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer >= 1")
+    return value
 
 
 def best_rate(fn: Callable[[], int], min_time_s: float = 0.5, repeats: int = 3) -> float:

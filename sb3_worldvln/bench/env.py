@@ -13,13 +13,13 @@ import time
 
 import numpy as np
 
-from sb3_worldvln.bench.common import print_table, write_json
+from sb3_worldvln.bench.common import positive_int, print_table, write_json
 from sb3_worldvln.env_util import VEC_ENV_KINDS, make_vec_env
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--env", default="worldvln/UAVFlow-v0", help="env id (default: %(default)s)")
-    parser.add_argument("--n-envs", type=int, nargs="+", default=[16, 64], help="sub-env counts")
+    parser.add_argument("--n-envs", type=positive_int, nargs="+", default=[16, 64], help="sub-env counts")
     parser.add_argument("--kinds", nargs="+", default=list(VEC_ENV_KINDS), choices=VEC_ENV_KINDS)
     parser.add_argument("--seconds", type=float, default=3.0, help="timed seconds per case")
     parser.add_argument("--resolution", type=int, nargs=2, default=[64, 64], metavar=("H", "W"))
