@@ -4,15 +4,16 @@ same budget, each scored on Fixed, Open-train and held-out phrasings of the UAVF
     python benchmarks/language_ab.py --out runs/language_ab --minutes 16 \\
         --arms hashed:mixed glove:mixed hashed:mixed:lang glove:mixed:lang
 
-An arm is ``tokenizer:instructions[:lang][:tune]``: the env's tokenizer (``hashed`` ids or ``glove``
-vectors), the demonstrations' phrasing (``fixed`` or ``mixed`` = Fixed + train paraphrases; never the
-held-out ones), ``lang`` adds stage 1's auxiliary language loss (weight 1) and ``tune`` fine-tunes the
-GloVe vectors at 0.1x the learning rate. All arms run at once, one torch thread each, so they share
-the machine's load equally: compare them within one invocation, and read the step counts beside the
-minutes (a busy machine trains fewer steps). Arms with the same tokenizer and phrasing share one
-demonstration folder. Each arm's folder gets ``test.json`` / ``test.md`` (``sb3-worldvln eval``), and
-``--out`` gets ``results.json`` and ``results.md`` (SR per arm and style, per class, main-phase steps
-and samples/s). Rerunning skips what is done.
+An arm is ``tokenizer:instructions[:lang][:tune]``: the env's tokenizer (``hashed`` ids, ``glove``
+vectors or ``minilm``, the frozen MiniLM encoder's token outputs), the demonstrations' phrasing
+(``fixed`` or ``mixed`` = Fixed + train paraphrases; never the held-out ones), ``lang`` adds stage 1's
+auxiliary language loss (weight 1) and ``tune`` fine-tunes the GloVe vectors at 0.1x the learning rate.
+All arms run at once, one torch thread each, so they share the machine's load equally: compare them
+within one invocation, and read the step counts beside the minutes (a busy machine trains fewer steps).
+Arms with the same tokenizer and phrasing share one demonstration folder. Each arm's folder gets
+``test.json`` / ``test.md`` (``sb3-worldvln eval``), and ``--out`` gets ``results.json`` and
+``results.md`` (SR per arm and style, per class, main-phase steps and samples/s). Rerunning skips what
+is done.
 """
 
 from __future__ import annotations
@@ -31,9 +32,10 @@ def parse_arm(spec: str) -> dict:
     """``tokenizer:instructions[:lang][:tune]`` -> its settings; ValueError naming what is valid."""
     parts = spec.split(":")
     flags = set(parts[2:])
-    if len(parts) < 2 or parts[0] not in ("hashed", "glove") or parts[1] not in ("fixed", "mixed") \
+    if len(parts) < 2 or parts[0] not in ("hashed", "glove", "minilm") or parts[1] not in ("fixed", "mixed") \
             or not flags <= {"lang", "tune"} or ("tune" in flags and parts[0] != "glove"):
-        raise ValueError(f"arm {spec!r} must be (hashed|glove):(fixed|mixed)[:lang][:tune], tune with glove only")
+        raise ValueError(f"arm {spec!r} must be (hashed|glove|minilm):(fixed|mixed)[:lang][:tune], "
+                         "tune with glove only")
     return {"name": spec.replace(":", "_"), "tokenizer": parts[0], "instructions": parts[1],
             "lang": "lang" in flags, "tune": "tune" in flags}
 

@@ -74,8 +74,8 @@ class CompareConfig:
         (:mod:`sb3_worldvln.envs.instructions`).
     :param eval_instructions: phrasing of the validation curves and the final table (any style,
         ``"heldout"`` included, or a user file).
-    :param tokenizer: instruction tokenizer of every env, ``"hashed"`` or ``"glove"`` (whose pretrained
-        vectors the WorldVLN models then read; :mod:`sb3_worldvln.envs.text`).
+    :param tokenizer: instruction tokenizer of every env, ``"hashed"``, ``"glove"`` or ``"minilm"``
+        (whose pretrained vectors or encoder the WorldVLN models then read; :mod:`sb3_worldvln.envs.text`).
     """
 
     suite: str = "uavflow"
@@ -447,9 +447,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--eval-instructions", default=defaults.eval_instructions,
                         help="phrasing of the curves and the final table: fixed, open, heldout, mixed or a template "
                              "file (default: %(default)s)")
-    parser.add_argument("--tokenizer", default=defaults.tokenizer, choices=("hashed", "glove"),
-                        help="instruction tokenizer of every env: hashed word ids, or the GloVe vocabulary whose "
-                             "pretrained vectors the WorldVLN models read (default: %(default)s)")
+    parser.add_argument("--tokenizer", default=defaults.tokenizer, choices=("hashed", "glove", "minilm"),
+                        help="instruction tokenizer of every env: hashed word ids, the GloVe vocabulary whose "
+                             "pretrained vectors the WorldVLN models read, or MiniLM word pieces read by its "
+                             "frozen encoder (extra minilm) (default: %(default)s)")
     parser.add_argument("--threads", type=int, default=None,
                         help="torch CPU threads (default: torch's choice; 1 on a machine shared with other jobs, "
                              "where 2 threads on a busy core ran stage 1 up to 20x slower)")

@@ -54,9 +54,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="phrasing of the demonstrations' instructions: open = the train phrasings, mixed = "
                              "Fixed or Open per episode, or a file of user templates; the held-out phrasings are "
                              "for evaluation only (default: %(default)s)")
-    parser.add_argument("--tokenizer", choices=("hashed", "glove"), default="hashed",
-                        help="instruction tokenizer of the demonstrations: hashed word ids, or the GloVe "
-                             "vocabulary, whose pretrained vectors the model then reads (default: %(default)s)")
+    parser.add_argument("--tokenizer", choices=("hashed", "glove", "minilm"), default="hashed",
+                        help="instruction tokenizer of the demonstrations: hashed word ids, the GloVe "
+                             "vocabulary, whose pretrained vectors the model then reads, or MiniLM word pieces, "
+                             "read by its frozen encoder (extra minilm) (default: %(default)s)")
     parser.add_argument("--height", type=int, default=64)
     parser.add_argument("--width", type=int, default=64)
     parser.add_argument("--minutes", type=float, default=10.0, help="training wall-clock budget (all phases)")

@@ -5,8 +5,9 @@ encode the instruction, build the world model's cached context, predict the next
 and decode the (K, A) action. Observations are random, with the simulator's default spaces (64x64,
 T_ctx = 9, K = 8, A = 4, L = 48), so no env is needed.
 
-``ms_text_per_call`` is the instruction encoder's share (the word embedding, hashed-learned or
-GloVe with ``--tokenizer glove``, and the text transformer): it is paid once per distinct instruction
+``ms_text_per_call`` is the instruction encoder's share (the word embedding, hashed-learned,
+GloVe with ``--tokenizer glove`` or the frozen MiniLM encoder with ``--tokenizer minilm``, and the text
+transformer): it is paid once per distinct instruction
 in stage 1's samples and per segment in a rollout.
 
 ``--compete N`` also measures each case beside N CPU-bound processes (a busy companion computer) and
@@ -50,8 +51,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="also measure beside N CPU-bound competing processes (default 0: idle only)")
     parser.add_argument("--min-time", type=float, default=1.0, help="seconds per timed repeat")
     parser.add_argument("--device", default="cpu")
-    parser.add_argument("--tokenizer", default="hashed", choices=("hashed", "glove"),
-                        help="instruction tokenizer of the spaces: glove gives the policy GloVe vectors")
+    parser.add_argument("--tokenizer", default="hashed", choices=("hashed", "glove", "minilm"),
+                        help="instruction tokenizer of the spaces: glove gives the policy GloVe vectors, "
+                             "minilm the frozen MiniLM encoder (cached per distinct instruction)")
 
 
 def spaces_for(height: int, width: int, segment_len: int, context_frames: int,
@@ -82,6 +84,8 @@ def measure(policy: WorldVLNPolicy, batch: int, deterministic: bool, min_time: f
         return batch
 
     def encode_text() -> int:
+        # Uncached: a distinct instruction's cost (a frozen encoder caches the ones it has seen).
+        policy.extractor.text_encoder.clear_cache()
         with torch.no_grad():
             policy.extractor.text_encoder(obs["instruction"])
         return batch

@@ -12,9 +12,13 @@ from dataclasses import asdict, dataclass, fields, replace
 ACTION_HEADS = ("categorical", "gaussian")
 QUANTIZER_CODEBOOKS = ("shared", "per_scale")
 DEAD_CODE_POOLS = ("finest", "all")
-TEXT_EMBEDDINGS = ("learned", "glove")
-PRETRAINED_TOKENIZERS = {"glove": "glove-v1"}
+TEXT_EMBEDDINGS = ("learned", "glove", "minilm")
+PRETRAINED_TOKENIZERS = {"glove": "glove-v1", "minilm": "minilm-v1"}
 """Pretrained text embedding -> the instruction tokenizer whose ids index its rows."""
+TOKENIZER_SPECIAL_IDS = {"minilm-v1": {"first_digit_id": 1014, "decimal_point_id": 1012, "unknown_id": 100}}
+"""Tokenizers whose digit, decimal-point and unknown ids are not the hashed/GloVe reserved ones
+(``sb3_worldvln.envs.text``: BERT's ``"0"``..``"9"`` are 1014-1023, ``"."`` 1012, ``[UNK]`` 100)."""
+_DEFAULT_SPECIAL_IDS = {"first_digit_id": 2, "decimal_point_id": 12, "unknown_id": 1}
 
 
 @dataclass
@@ -61,17 +65,22 @@ class WorldVLNConfig:
         :func:`~sb3_worldvln.model.text.number_values`). Instructions spell magnitudes digit by digit,
         and without it a stage-1 policy rotated about the same angle whatever the number said.
     :param first_digit_id, decimal_point_id: the instruction tokenizer's ids of digit 0 (digits 0-9 are
-        consecutive from it) and of a decimal point; the defaults are ``sb3_worldvln.envs.text``'s.
+        consecutive from it) and of a decimal point; the defaults are ``sb3_worldvln.envs.text``'s
+        reserved ids, replaced by the tokenizer's own for one listed in :data:`TOKENIZER_SPECIAL_IDS`
+        (``minilm-v1``, whose ``"."`` is both decimal point and sentence end).
     :param text_embedding: where word vectors come from: ``"learned"`` (a table trained from
         scratch), ``"glove"`` (the GloVe 6B 50-d vectors shipped with the package, through a trainable
-        projection; needs tokenizer ``glove-v1``), or ``"auto"`` (``"glove"`` for ``glove-v1``,
-        ``"learned"`` otherwise).
+        projection; needs tokenizer ``glove-v1``), ``"minilm"`` (all-MiniLM-L6-v2's frozen contextual
+        token outputs through a trainable projection, ``sb3_worldvln.model.minilm``; needs tokenizer
+        ``minilm-v1`` and the ``minilm`` extra), or ``"auto"`` (the pretrained embedding of the
+        tokenizer, ``"learned"`` for ``hashed-v1``).
     :param text_finetune_scale: with pretrained vectors, 0 keeps them frozen; s > 0 trains a
         zero-initialised offset that is multiplied by s, so the vectors move at s times the
         optimiser's rate whatever the optimiser.
     :param num_reserved_ids: ids below this are padding, digits and punctuation (the tokenizer's
         reserved ids); with pretrained vectors they also get a trained embedding of their own.
-    :param unknown_id: the tokenizer's id of a word outside its vocabulary.
+    :param unknown_id: the tokenizer's id of a word outside its vocabulary (``[UNK]`` = 100 for
+        ``minilm-v1``).
 
     World model:
 
@@ -186,6 +195,11 @@ class WorldVLNConfig:
         _check_int("instruction_len", self.instruction_len, 1, 4096)
         _check_int("vocab_size", self.vocab_size, 2, 1 << 24)
         _check_int("state_dim", self.state_dim, 0, 1024)
+        special = {k: getattr(self, k) for k in _DEFAULT_SPECIAL_IDS}
+        if self.tokenizer in TOKENIZER_SPECIAL_IDS and special == _DEFAULT_SPECIAL_IDS:
+            # The defaults are the hashed/GloVe ids, meaningless for this tokenizer: use its own.
+            for key, value in TOKENIZER_SPECIAL_IDS[self.tokenizer].items():
+                setattr(self, key, value)
         _check_int("first_digit_id", self.first_digit_id, 1, self.vocab_size - 10)
         _check_int("decimal_point_id", self.decimal_point_id, 1, self.vocab_size - 1)
         if self.first_digit_id <= self.decimal_point_id < self.first_digit_id + 10:
@@ -264,7 +278,8 @@ class WorldVLNConfig:
 
     def _check_text_embedding(self) -> None:
         if self.text_embedding == "auto":
-            self.text_embedding = "glove" if self.tokenizer == PRETRAINED_TOKENIZERS["glove"] else "learned"
+            by_tokenizer = {t: e for e, t in PRETRAINED_TOKENIZERS.items()}
+            self.text_embedding = by_tokenizer.get(self.tokenizer, "learned")
         if self.text_embedding not in TEXT_EMBEDDINGS:
             raise ValueError(f"text_embedding={self.text_embedding!r} is not one of {('auto', *TEXT_EMBEDDINGS)}")
         wanted = PRETRAINED_TOKENIZERS.get(self.text_embedding)

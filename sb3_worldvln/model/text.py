@@ -1,4 +1,5 @@
-"""Instruction encoder: word embeddings (learned, or pretrained GloVe vectors) and a small transformer."""
+"""Instruction encoder: word embeddings (learned, pretrained GloVe vectors, or MiniLM's frozen
+contextual token outputs) and a small transformer."""
 
 from __future__ import annotations
 
@@ -14,6 +15,7 @@ from torch import nn
 
 from sb3_worldvln.model.config import WorldVLNConfig
 from sb3_worldvln.model.layers import Block, sincos_1d
+from sb3_worldvln.model.minilm import MINILM_WIDTH, MiniLMEncoder
 
 NUMBER_PERIODS = (10.0, 30.0, 90.0, 360.0)
 """Periods of the sine-cosine features of a number's value (:func:`number_features`)."""
@@ -115,6 +117,23 @@ def number_features(values: torch.Tensor) -> torch.Tensor:
                       torch.sin(angles), torch.cos(angles)], dim=-1)
 
 
+class MiniLMEmbedding(nn.Module):
+    """all-MiniLM-L6-v2's frozen token outputs (:class:`~sb3_worldvln.model.minilm.MiniLMEncoder`,
+    cached per distinct instruction) through a trained projection to ``width``.
+
+    The encoder's weights are non-persistent: never in the state dict, rebuilt from the package.
+    """
+
+    def __init__(self, width: int) -> None:
+        super().__init__()
+        self.encoder = MiniLMEncoder()
+        self.project = nn.Linear(MINILM_WIDTH, width)
+
+    def forward(self, ids: torch.Tensor) -> torch.Tensor:
+        """:param ids: (B, L) int64 ``minilm-v1`` ids. :return: (B, L, width)."""
+        return self.project(self.encoder(ids))
+
+
 class TextEncoder(nn.Module):
     """Encodes instruction ids (B, L) int64 (0 = padding) into (B, L, text_width) and a validity mask.
 
@@ -122,7 +141,9 @@ class TextEncoder(nn.Module):
     single digits (see ``sb3_worldvln.envs.text``); ``config.text_embedding`` says whether their
     vectors are learned from scratch (any tokenizer) or GloVe's (:class:`PretrainedEmbedding`, for
     tokenizer ``glove-v1``), whose neighbours make a synonym never seen in training read like its
-    word. The transformer above them keeps word order ("left of" vs "right of"). With ``config.number_embedding``
+    word, or MiniLM's frozen contextual token outputs (:class:`MiniLMEmbedding`, for tokenizer
+    ``minilm-v1``, word pieces in ``[CLS] ... [SEP]``), which read a word in its sentence. The
+    transformer above them keeps word order ("left of" vs "right of"). With ``config.number_embedding``
     every token of a number also gets an MLP embedding of the number's value, zero at initialisation:
     from digit embeddings alone the model has to learn place value, and did not in stage 1's budget.
     """
@@ -132,6 +153,8 @@ class TextEncoder(nn.Module):
         self.config = config
         if config.text_embedding == "learned":
             self.embedding = nn.Embedding(config.vocab_size, config.text_width, padding_idx=0)
+        elif config.text_embedding == "minilm":
+            self.embedding = MiniLMEmbedding(config.text_width)
         else:
             table = pretrained_table(config.text_embedding)
             if table.shape[0] != config.vocab_size:
@@ -182,6 +205,12 @@ class TextEncoder(nn.Module):
         for block in self.blocks:
             x, _ = block(x, mask)
         return self.norm(x) * valid[..., None], valid
+
+    def clear_cache(self) -> None:
+        """Forget the frozen encoder's cached instructions, if the embedding has one (MiniLM)."""
+        encoder = getattr(self.embedding, "encoder", None)
+        if encoder is not None:
+            encoder.clear_cache()
 
     def known_ids(self, ids: torch.Tensor) -> torch.Tensor:
         """Bool mask like ``ids``: True where the encoder has a meaningful vector for the id. With
