@@ -16,6 +16,7 @@ def test_arms_parse_and_bad_arms_name_the_grammar():
     assert (arm["name"], arm["tokenizer"], arm["instructions"], arm["lang"], arm["tune"]) == (
         "glove_mixed_lang_tune", "glove", "mixed", True, True)
     assert language_ab.parse_arm("hashed:fixed")["lang"] is False
-    for bad in ("hashed", "bert:fixed", "glove:heldout", "glove:mixed:fast", "hashed:mixed:tune"):
-        with pytest.raises(ValueError, match=r"must be \(hashed\|glove\):\(fixed\|mixed\)"):
+    assert language_ab.parse_arm("minilm:mixed:lang")["tokenizer"] == "minilm"
+    for bad in ("hashed", "bert:fixed", "glove:heldout", "glove:mixed:fast", "hashed:mixed:tune", "minilm:mixed:tune"):
+        with pytest.raises(ValueError, match=r"must be \(hashed\|glove\|minilm\):\(fixed\|mixed\)"):
             language_ab.parse_arm(bad)

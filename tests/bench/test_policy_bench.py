@@ -1,8 +1,10 @@
+import importlib.util
 import json
 
 import pytest
 
 from sb3_worldvln.cli import main
+from sb3_worldvln.envs.text import MINILM_PACKAGE
 
 
 def test_policy_bench_records_each_preset_and_batch_with_its_overrides(tmp_path, one_thread):
@@ -28,6 +30,15 @@ def test_policy_bench_records_the_text_encoders_share_per_tokenizer(tmp_path, on
     (record,) = json.loads(out.read_text())
     assert record["tokenizer"] == "glove-v1"
     assert 0 < record["ms_text_per_call"] < record["ms_per_call"]
+
+
+@pytest.mark.skipif(importlib.util.find_spec(MINILM_PACKAGE) is None, reason="the minilm extra is not installed")
+def test_policy_bench_times_minilm_per_distinct_instruction(tmp_path, one_thread):
+    out = tmp_path / "minilm.json"
+    assert main(["bench", "policy", "--presets", "tiny", "--batches", "1", "--resolution", "32", "32",
+                 "--min-time", "0.05", "--tokenizer", "minilm", "--json", str(out)]) == 0
+    (record,) = json.loads(out.read_text())
+    assert record["tokenizer"] == "minilm-v1" and record["ms_text_per_call"] > 0
 
 
 def test_policy_bench_rejects_a_bad_override_by_name(capsys):
