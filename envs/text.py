@@ -263,11 +263,16 @@ def minilm_dir() -> Path:
     return Path(next(iter(spec.submodule_search_locations))) / "model"
 
 
-def _bert_is_punctuation(char: str) -> bool:
-    # BERT's rule: every non-alphanumeric ASCII symbol, and any Unicode punctuation (category P*).
+_CJK_RANGES = ((0x4E00, 0x9FFF), (0x3400, 0x4DBF), (0x20000, 0x2A6DF), (0x2A700, 0x2B73F), (0x2B740, 0x2B81F),
+               (0x2B820, 0x2CEAF), (0xF900, 0xFAFF), (0x2F800, 0x2FA1F))
+
+
+def _bert_splits(char: str) -> bool:
+    """Whether BERT's basic tokenizer makes ``char`` a piece of its own: any non-alphanumeric ASCII
+    symbol, Unicode punctuation (category P*) and CJK ideographs."""
     code = ord(char)
     return 33 <= code <= 47 or 58 <= code <= 64 or 91 <= code <= 96 or 123 <= code <= 126 \
-        or unicodedata.category(char).startswith("P")
+        or unicodedata.category(char).startswith("P") or any(lo <= code <= hi for lo, hi in _CJK_RANGES)
 
 
 def bert_basic_split(text: str) -> list[str]:
@@ -275,9 +280,9 @@ def bert_basic_split(text: str) -> list[str]:
     ``fly 3 . 5 m , now !``.
 
     Control characters are dropped, text is lowercased and stripped of accents (NFD, marks removed),
-    split on whitespace, and every punctuation character and digit becomes a piece of its own (BERT
-    keeps ``"90"`` whole; the project reads magnitudes digit by digit). ``°`` reads as ``degrees``,
-    as with the other tokenizers.
+    split on whitespace, and every punctuation character, CJK ideograph and digit becomes a piece of
+    its own (BERT keeps ``"90"`` whole; the project reads magnitudes digit by digit). ``°`` reads as
+    ``degrees``, as with the other tokenizers.
     """
     pieces: list[str] = []
     for word in text.lower().split():
@@ -285,7 +290,7 @@ def bert_basic_split(text: str) -> list[str]:
                        if unicodedata.category(c) != "Mn" and not unicodedata.category(c).startswith("C"))
         current = ""
         for char in word:
-            if _bert_is_punctuation(char) or char.isdigit() or char in _SYMBOL_WORDS:
+            if _bert_splits(char) or char.isdigit() or char in _SYMBOL_WORDS:
                 pieces += [current] if current else []
                 pieces.append(_SYMBOL_WORDS.get(char, char))
                 current = ""

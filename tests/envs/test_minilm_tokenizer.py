@@ -22,8 +22,9 @@ needs_minilm = pytest.mark.skipif(importlib.util.find_spec(text.MINILM_PACKAGE) 
     ("Turn 90\u00b0 clockwise", [101, 2735, 1023, 1014, 5445, 22839, 102]),
     # an accent is stripped (café -> cafe), an apostrophe is its own piece, hover -> "ho ##ver"
     ("the caf\u00e9's hover", [101, 1996, 7668, 1005, 1055, 25215, 2099, 102]),
-    # a character the vocabulary lacks becomes [UNK]
+    # a character the vocabulary lacks becomes [UNK]; CJK ideographs are pieces of their own
     ("go \u2603 now", [101, 2175, 100, 2085, 102]),
+    ("fly \u4e2d\u6587 now", [101, 4875, 1746, 1861, 2085, 102]),
 ])
 def test_ids_by_hand(sentence, ids):
     tokenizer = text.get_tokenizer("minilm")
