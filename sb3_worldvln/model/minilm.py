@@ -82,7 +82,9 @@ class MiniLMEncoder(nn.Module):
     Deterministic (no dropout, whatever the mode) and without gradients, so :meth:`forward` caches
     each distinct instruction's outputs: an LRU of up to ``cache_size`` rows, keyed by the row's
     ids up to the last non-padding one (outputs do not depend on how much padding follows: it is masked).
-    A row of ~20 tokens takes ~30 KB, so the default 2,048 rows bound the cache near 60 MB.
+    A row takes 1.5 KB per token (~30 KB for a typical 20-token instruction), so the default 2,048
+    rows hold about 60 MB, at most 150 MB with 48-token rows; 2,048 covers the distinct instructions of
+    stage 1's default 2,000 demonstration episodes.
 
     :param cache_size: instructions kept; 0 disables the cache.
     """
