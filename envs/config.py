@@ -26,8 +26,9 @@ class InterfaceConfig:
     :param instruction_len: L, token ids per instruction (padded / truncated; 4 to 1024).
     :param vocab_size: size of the hashed sub-word vocabulary (64 to 2**24); a vocabulary tokenizer
         has its own fixed size and ignores it.
-    :param tokenizer: instruction tokenizer, ``"hashed"`` (default) or ``"glove"`` (a fixed English
-        vocabulary matching the model's pretrained GloVe table); see ``sb3_worldvln.envs.text``.
+    :param tokenizer: instruction tokenizer, ``"hashed"`` (default), ``"glove"`` (a fixed English
+        vocabulary matching the model's pretrained GloVe table) or ``"minilm"`` (all-MiniLM-L6-v2's
+        word pieces, for its frozen encoder; extra ``minilm``); see ``sb3_worldvln.envs.text``.
     :param stop_translation_m, stop_yaw_deg: a segment whose every waypoint moves less than both
         ends the episode (the benchmarks' near-zero-motion stop).
     """

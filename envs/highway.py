@@ -57,7 +57,7 @@ class DrivingConfig:
     :param context_frames: recent frames kept after the first one (>= 1).
     :param instruction_len: L, token ids per instruction (>= 1).
     :param vocab_size: size of the hashed vocabulary (see :func:`~sb3_worldvln.envs.text.tokenize`).
-    :param tokenizer: instruction tokenizer, ``"hashed"`` or ``"glove"`` (:mod:`sb3_worldvln.envs.text`).
+    :param tokenizer: instruction tokenizer, ``"hashed"``, ``"glove"`` or ``"minilm"`` (:mod:`sb3_worldvln.envs.text`).
     :param max_segments: segments before the episode is truncated (>= 1).
     :param policy_frequency: waypoints per second (Hz, > 0).
     :param simulation_frequency: highway-env integration steps per second (Hz), a multiple of

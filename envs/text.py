@@ -1,6 +1,6 @@
 """Instruction tokenizers: text -> fixed-length integer ids, numbers digit by digit.
 
-Two named, versioned tokenizers (:func:`get_tokenizer`); the name travels in the observation space
+Three named, versioned tokenizers (:func:`get_tokenizer`); the name travels in the observation space
 (:class:`~sb3_worldvln.envs.spaces.InstructionIds`) and so in every model zip, and a policy refuses
 an env whose tokenizer it was not built for:
 
@@ -10,8 +10,11 @@ an env whose tokenizer it was not built for:
   6B 50-d table that ships with the model (``sb3_worldvln.model.text``), so a synonym the model never
   saw in training still lands near its word. Words outside it become :data:`UNK_ID` and are reported
   by :meth:`InstructionTokenizer.unknown_words`. Built by ``tools/build_glove_table.py``.
+* ``"minilm"`` (``minilm-v1``, extra ``minilm``): BERT uncased WordPiece over all-MiniLM-L6-v2's
+  vocabulary, digits one by one, for the model's frozen MiniLM encoder (:class:`WordPieceTokenizer`).
 
-Both share the pieces and the reserved ids. An instruction becomes ``(length,) int64``, 0 = padding:
+``hashed`` and ``glove`` share the pieces and the reserved ids below. An instruction becomes
+``(length,) int64``, 0 = padding:
 
 * Text is lowercased, then split into pieces: runs of letters (words), single digits, and single
   punctuation characters. ``"Fly 3.5 m to the red car's left."`` splits into

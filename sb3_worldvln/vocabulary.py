@@ -1,7 +1,8 @@
 """Which words of a user's instructions a policy does not know, so commands can say so up front.
 
 A word is unknown to a policy when its text encoder holds no meaningful vector for it: with the
-``glove`` tokenizer, a word outside the GloVe vocabulary (it reads as the unknown id); with learned
+``glove`` tokenizer, a word outside the GloVe vocabulary (it reads as the unknown id); with ``minilm``,
+a word its word pieces cannot spell (rare: they spell any Latin-alphabet word); with learned
 embeddings (the ``hashed`` tokenizer), a word whose id stage 1 and RL never showed the encoder (its
 vector is its random initialisation). Success rates on such wording measure guessing, not language.
 """
