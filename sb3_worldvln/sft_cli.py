@@ -80,6 +80,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--language-weight", type=float, default=SFTConfig.language_weight,
                         help="weight of the auxiliary loss that reads each instruction step's class and slots "
                              "off the text encoder (privileged, stage 1 only; 0: off)")
+    parser.add_argument("--min-main-steps", type=int, default=SFTConfig.min_main_steps,
+                        help="main-phase steps taken even past the clock, so a slow machine still trains a "
+                             "model (default: %(default)s)")
     parser.add_argument("--decoder-latents", default=SFTConfig.decoder_latents, choices=("gt", "predicted", "both"),
                         help="what the action decoder trains on: ground-truth or the world model's predicted latents")
     parser.add_argument("--no-predicted-grad", action="store_true",
@@ -149,7 +152,7 @@ def run(args: argparse.Namespace) -> int:
         preset=args.preset, model_overrides=overrides, minutes=args.minutes, batch_size=args.batch_size, lr=args.lr,
         lr_schedule=args.lr_schedule, lr_final_ratio=args.lr_final_ratio,
         wm_weight=args.wm_weight, act_weight=args.act_weight, goal_weight=args.goal_weight,
-        language_weight=args.language_weight,
+        language_weight=args.language_weight, min_main_steps=args.min_main_steps,
         decoder_latents=args.decoder_latents, predicted_grad=not args.no_predicted_grad, teacher=not args.no_teacher,
         tokenizer_keep_best=not args.tokenizer_last, tokenizer_from=args.tokenizer_from,
         eval_every_minutes=args.eval_every, eval_episodes=args.eval_episodes, final_eval_episodes=args.final_eval,

@@ -884,13 +884,14 @@ def test_sft_cli_options_reach_the_run_and_bad_model_overrides_fail_before_demos
     assert main([*common, "--out", str(out), *overrides, "--lr-schedule", "cosine", "--instructions", "mixed",
                  "--wm-weight", "0.25", "--act-weight", "2", "--goal-weight", "0.5", "--noise-prob", "0.5",
                  "--noise-scale", "0.3", "--average-from-minutes", "0", "--average-every", "3", "--seed", "4",
-                 "--demo-seed", "2", "--tokenizer-last"]) == 0
+                 "--demo-seed", "2", "--tokenizer-last", "--language-weight", "0.5", "--min-main-steps", "2"]) == 0
     config = json.loads((out / "history.json").read_text())["config"]
     assert (config["average_from_minutes"], config["average_every"], config["seed"]) == (0.0, 3, 4)
     assert config["model_overrides"] == {"dead_code_threshold": 0, "codebook": "per_scale"}
     assert config["lr_schedule"] == "cosine"
     assert (config["wm_weight"], config["act_weight"], config["goal_weight"]) == (0.25, 2.0, 0.5)
     assert config["tokenizer_keep_best"] is False
+    assert (config["language_weight"], config["min_main_steps"]) == (0.5, 2)
     spec = json.loads((out / "demos" / "manifest.json").read_text())["spec"]
     assert (spec["instructions"], spec["noise_prob"], spec["noise_scale"], spec["seed"]) == ("mixed", 0.5, 0.3, 2)
     model = PPO.load(out / MODEL_ZIP, device="cpu")
