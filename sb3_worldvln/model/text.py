@@ -4,7 +4,7 @@ contextual token outputs) and a small transformer."""
 from __future__ import annotations
 
 import functools
-import hashlib
+import io
 import math
 import os
 from pathlib import Path
@@ -13,6 +13,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from sb3_worldvln.data_files import read_pinned
 from sb3_worldvln.model.config import WorldVLNConfig
 from sb3_worldvln.model.layers import Block, sincos_1d
 from sb3_worldvln.model.minilm import MINILM_WIDTH, MiniLMEncoder
@@ -32,11 +33,8 @@ is ``(50050, 50) float16``, row i the vector of tokenizer ``glove-v1``'s id i (b
 @functools.cache
 def _read_table(name: str) -> np.ndarray:
     filename, digest = PRETRAINED_TABLES[name]
-    path = Path(__file__).parent / "data" / filename
-    data = path.read_bytes()
-    if hashlib.sha256(data).hexdigest() != digest:
-        raise RuntimeError(f"{path.name} is not the {name!r} table this version ships; reinstall sb3-worldvln")
-    table = np.load(path).astype(np.float32)
+    data = read_pinned(Path(__file__).parent / "data" / filename, digest, f"the {name!r} table this version ships")
+    table = np.load(io.BytesIO(data)).astype(np.float32)
     # Unit mean norm over the words, so the projection starts at the scale of a learned embedding.
     return table / np.linalg.norm(table[table.any(1)], axis=1).mean()
 
