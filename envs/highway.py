@@ -94,7 +94,7 @@ class DrivingConfig:
             value = getattr(self, name)
             if not isinstance(value, (int, np.integer)) or value < low:
                 raise ValueError(f"{name}={value!r} must be an integer >= {low}")
-        self.text_tokenizer = get_tokenizer(self.tokenizer, self.vocab_size)  # validates both
+        get_tokenizer(self.tokenizer, self.vocab_size)  # validates both
         if self.policy_frequency <= 0:
             raise ValueError(f"policy_frequency={self.policy_frequency!r} must be > 0 Hz")
         ratio = self.simulation_frequency / self.policy_frequency
@@ -169,6 +169,7 @@ class _DrivingEnv(gym.Env):
             raise ValueError(f"split={split!r} is not one of {SPLITS}")
         pick_phrase(("",), ("",), instructions, np.random.default_rng(0))  # validates the value
         self.config = DrivingConfig(**config)
+        self.tokenizer = get_tokenizer(self.config.tokenizer, self.config.vocab_size)
         self.split = split
         self.instructions = instructions
         self.render_mode = render_mode
@@ -273,7 +274,7 @@ class _DrivingEnv(gym.Env):
         self.segment = 0
         self.time_s = 0.0
         self.crashed = self.offroad = False
-        self.token_ids = self.config.text_tokenizer.encode(self.instruction_text, self.config.instruction_len)
+        self.token_ids = self.tokenizer.encode(self.instruction_text, self.config.instruction_len)
         first = self._render_inner()
         self.first_frame = first
         self.recent = deque([first] * self.config.context_frames, maxlen=self.config.context_frames)

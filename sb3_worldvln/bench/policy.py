@@ -28,8 +28,8 @@ import torch
 from gymnasium import spaces
 
 from sb3_worldvln.bench.common import best_rate, print_table, write_json
-from sb3_worldvln.envs.spaces import InstructionIds
-from sb3_worldvln.envs.text import get_tokenizer
+from sb3_worldvln.envs.config import InterfaceConfig
+from sb3_worldvln.envs.spaces import action_space, observation_space
 from sb3_worldvln.model.config import PRESETS
 from sb3_worldvln.policy import WorldVLNPolicy
 from sb3_worldvln.sft_cli import model_override
@@ -58,14 +58,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def spaces_for(height: int, width: int, segment_len: int, context_frames: int,
                tokenizer: str = "hashed") -> tuple[spaces.Dict, spaces.Box]:
-    """The simulator's default observation and action spaces at the given sizes."""
-    words = get_tokenizer(tokenizer)
-    obs = spaces.Dict(
-        frames=spaces.Box(0, 255, (1 + context_frames, height, width, 3), np.uint8),
-        instruction=InstructionIds(words.vocab_size, 48, words.name),
-        state=spaces.Box(-np.inf, np.inf, (6,), np.float32),
-    )
-    return obs, spaces.Box(-1, 1, (segment_len, 4), np.float32)
+    """The drone envs' observation and action spaces at the given sizes (``envs.spaces``)."""
+    config = InterfaceConfig(height=height, width=width, segment_len=segment_len, context_frames=context_frames,
+                             tokenizer=tokenizer)
+    return observation_space(config), action_space(config)
 
 
 def measure(policy: WorldVLNPolicy, batch: int, deterministic: bool, min_time: float, device: str) -> dict:
@@ -124,11 +120,11 @@ def run(args: argparse.Namespace) -> int:
     if args.compete < 0 or any(t < 0 for t in args.threads):
         raise SystemExit(f"--compete {args.compete} and --threads {args.threads} must be >= 0")
     default_threads = torch.get_num_threads()
-    obs_space, action_space = spaces_for(*args.resolution, args.segment_len, args.context_frames, args.tokenizer)
+    obs_space, act_space = spaces_for(*args.resolution, args.segment_len, args.context_frames, args.tokenizer)
     records = []
     for preset in args.presets:
         torch.manual_seed(0)
-        policy = WorldVLNPolicy(obs_space, action_space, lambda _: 1e-4, preset=preset,
+        policy = WorldVLNPolicy(obs_space, act_space, lambda _: 1e-4, preset=preset,
                                 latent_sampling=args.latent_sampling, **dict(args.model)).to(args.device)
         policy.set_training_mode(False)
         params = sum(p.numel() for p in policy.parameters())
