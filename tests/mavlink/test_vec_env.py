@@ -138,7 +138,12 @@ def test_adversarial_actions_closed_loop(make_sim, tmp_path):
 
 def test_packet_loss_20_percent_mission_completes(make_sim, tmp_path):
     sim = make_sim(packet_loss=0.2, seed=3)
-    env = _env(sim, tmp_path)
+    # The simulated vehicle shares this process: late in a full run a garbage-collection pause once
+    # stalled its sender past the 0.3 s staleness limit and parked the vehicle (CI). This test is about
+    # loss, not staleness (test_supervisor.py covers that), so monitoring gets 1 s here.
+    env = _env(sim, tmp_path, safety=SafetyConfig(allow_arming=True, max_speed_m_s=3.0, max_accel_m_s2=6.0,
+                                                  max_yaw_rate_deg_s=180.0, telemetry_timeout_s=1.0,
+                                                  max_position_age_s=1.0))
     try:
         env.reset()
         start = env.vehicles[0].goal_enu.copy()
