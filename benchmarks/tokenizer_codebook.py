@@ -26,10 +26,10 @@ import time
 import numpy as np
 import torch
 
+from sb3_worldvln.commands.sft import model_override
 from sb3_worldvln.io import atomic_write_text
 from sb3_worldvln.sft.data import DemoData
 from sb3_worldvln.sft.train import SFTConfig, Trainer
-from sb3_worldvln.sft_cli import model_override
 
 
 def parse_variant(text: str) -> dict:

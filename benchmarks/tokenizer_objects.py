@@ -26,11 +26,11 @@ import numpy as np
 import torch
 from number_reading import model_label, write_report
 
+from sb3_worldvln.commands.eval import load_model
 from sb3_worldvln.envs.config import EnvConfig
 from sb3_worldvln.envs.render import Renderer
 from sb3_worldvln.envs.scene import Scene
 from sb3_worldvln.envs.tasks import episode_category, get_scene, make_episode, num_episodes
-from sb3_worldvln.eval_cli import load_model
 from sb3_worldvln.io import atomic_write_png
 
 OBJECT_CLASSES = ("approach", "land", "pass", "turn", "surround", "move")

@@ -1,4 +1,4 @@
-"""Weight averaging of snapshots of one run (``sb3-worldvln average``).
+"""Weight averaging of snapshots of one run (``sb3-worldvln average``: :mod:`sb3_worldvln.commands.average`).
 
 The uniform mean of the policy weights of several snapshots of one training run (stochastic weight
 averaging after the fact, Izmailov et al. 2018). Stage 1's test SR swings by several points between
@@ -13,13 +13,9 @@ same seed that differ in one loss weight averaged to 13% SR. So this is for one 
 
 from __future__ import annotations
 
-import argparse
-import os
-
 import torch
 
 from sb3_worldvln.checkpoints import load_model
-from sb3_worldvln.io import atomic_save_model
 
 
 def average_state_dicts(states: list[dict[str, torch.Tensor]]) -> dict[str, torch.Tensor]:
@@ -107,16 +103,3 @@ def average_models(paths: list[str], device: str = "cpu"):
     last.policy.load_state_dict(average_state_dicts([model.policy.state_dict() for model in models]))
     return last
 
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("models", nargs="+", metavar="ZIP",
-                        help="snapshots of one run (e.g. runs/x/model_90min.zip runs/x/model.zip); the "
-                             "last one gives the saved model everything but the policy weights")
-    parser.add_argument("--out", required=True, help="zip to write (written atomically)")
-    parser.add_argument("--device", default="cpu")
-
-
-def run(args: argparse.Namespace) -> int:
-    atomic_save_model(average_models(args.models, device=args.device), args.out)
-    print(f"[average] {len(args.models)} snapshots -> {os.path.abspath(args.out)}")
-    return 0

@@ -17,16 +17,17 @@ from sb3_worldvln.errors import UsageError
 
 # command name -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
-    "demo": ("sb3_worldvln.demo", "the main job: end-to-end demo on the embedded simulator"),
+    "demo": ("sb3_worldvln.experiments.demo", "the main job: end-to-end demo on the embedded simulator"),
     "bench": ("sb3_worldvln.bench", "benchmarks: render, env, policy throughput"),
-    "sft": ("sb3_worldvln.sft_cli", "stage 1: oracle demonstrations, then supervised training to an SB3 zip"),
-    "compare": ("sb3_worldvln.compare", "WorldVLN vs direct mapping vs PPO at equal env-step budgets, with a report"),
-    "imagine": ("sb3_worldvln.imagine", "imagination probe: predicted latents decoded beside the real frames"),
-    "fly": ("sb3_worldvln.fly", "fly a policy on a real or simulated (--dry-run) vehicle over MAVLink"),
+    "sft": ("sb3_worldvln.commands.sft", "stage 1: oracle demonstrations, then supervised training to an SB3 zip"),
+    "compare": ("sb3_worldvln.experiments.compare",
+                "WorldVLN vs direct mapping vs PPO at equal env-step budgets, with a report"),
+    "imagine": ("sb3_worldvln.commands.imagine", "imagination probe: predicted latents decoded beside the real frames"),
+    "fly": ("sb3_worldvln.commands.fly", "fly a policy on a real or simulated (--dry-run) vehicle over MAVLink"),
     "sim-vehicle": ("sb3_worldvln.envs.mavlink.sim_cli", "run a simulated PX4/ArduPilot MAVLink vehicle"),
-    "eval": ("sb3_worldvln.eval_cli", "evaluate a model or baseline on a split: paper tables, JSON, markdown"),
-    "average": ("sb3_worldvln.average", "average the policy weights of snapshots of one run into one zip"),
-    "zoo": ("sb3_worldvln.zoo", "rl_zoo3 train / enjoy (and -optimize) with GRPO registered"),
+    "eval": ("sb3_worldvln.commands.eval", "evaluate a model or baseline on a split: paper tables, JSON, markdown"),
+    "average": ("sb3_worldvln.commands.average", "average the policy weights of snapshots of one run into one zip"),
+    "zoo": ("sb3_worldvln.commands.zoo", "rl_zoo3 train / enjoy (and -optimize) with GRPO registered"),
 }
 
 

@@ -93,7 +93,7 @@ def test_sft_refuses_a_bad_model_override_in_one_line(tmp_path, capsys):
 
 
 def test_only_usage_errors_are_caught_a_bug_keeps_its_traceback(monkeypatch, capsys):
-    import sb3_worldvln.average as command
+    import sb3_worldvln.commands.average as command
 
     def usage_error(args):
         raise UsageError("--x 3 must be < 2")

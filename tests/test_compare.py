@@ -2,7 +2,7 @@
 
 import pytest
 
-from sb3_worldvln.compare import CompareConfig, claims, format_report, summarise
+from sb3_worldvln.experiments.compare import CompareConfig, claims, format_report, summarise
 
 
 def _result(method, seed, sr, ne=5.0, classes=None):

@@ -2,7 +2,7 @@ import imageio.v2 as imageio
 import numpy as np
 import pytest
 
-from sb3_worldvln.imagine import add_arguments, gif_frames, run, strip_image
+from sb3_worldvln.commands.imagine import add_arguments, gif_frames, run, strip_image
 from sb3_worldvln.sft import build_model
 
 pytestmark = pytest.mark.usefixtures("one_thread")

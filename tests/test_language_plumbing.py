@@ -7,9 +7,9 @@ import pytest
 from stable_baselines3 import PPO
 
 from sb3_worldvln.cli import main
-from sb3_worldvln.compare import CompareConfig
+from sb3_worldvln.commands.eval import model_env_config
 from sb3_worldvln.env_util import make_vec_env
-from sb3_worldvln.eval_cli import model_env_config
+from sb3_worldvln.experiments.compare import CompareConfig
 from sb3_worldvln.policy import WorldVLNPolicy
 
 ENV = dict(height=32, width=32, context_frames=4, segment_len=4, max_segments=2)

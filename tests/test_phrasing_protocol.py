@@ -158,8 +158,8 @@ def test_grpo_rollouts_hold_no_heldout_word():
 
 
 def test_training_entry_points_refuse_heldout_and_evaluation_accepts_it(tmp_path):
-    from sb3_worldvln.compare import CompareConfig
     from sb3_worldvln.evaluation import HoverPolicy, evaluate
+    from sb3_worldvln.experiments.compare import CompareConfig
 
     with pytest.raises(ValueError, match=HELDOUT_REFUSED):
         collect_demonstrations("uavflow", tmp_path / "d", 2, progress=False, instructions="heldout", **ENV)

@@ -12,12 +12,12 @@ import torch
 from stable_baselines3 import PPO
 
 from sb3_worldvln import GRPO
+from sb3_worldvln.commands.eval import load_model
 from sb3_worldvln.envs.config import EnvConfig
 from sb3_worldvln.envs.core import SimulatorCore
 from sb3_worldvln.envs.geometry import to_local
 from sb3_worldvln.envs.tasks import make_episode
 from sb3_worldvln.envs.vec_env import AerialVLNVecEnv
-from sb3_worldvln.eval_cli import load_model
 from sb3_worldvln.sft import DemoData, SFTConfig, Trainer, collect_demonstrations, observation_frames
 from sb3_worldvln.sft.data import GOAL_SCALE_M, demo_goals, goal_in_body_frame
 from sb3_worldvln.sft.train import CHECKPOINT, MODEL_ZIP, TOKENIZER_ZIP, raw_path, snapshot_path

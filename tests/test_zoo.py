@@ -14,8 +14,8 @@ from rl_zoo3 import hyperparams_opt  # noqa: E402
 from rl_zoo3.utils import ALGOS, get_class_by_name  # noqa: E402
 from stable_baselines3 import PPO  # noqa: E402
 
-from sb3_worldvln import zoo  # noqa: E402
 from sb3_worldvln.cli import main  # noqa: E402
+from sb3_worldvln.commands import zoo  # noqa: E402
 from sb3_worldvln.grpo import GRPO  # noqa: E402
 
 CONFIGS = Path(__file__).resolve().parent.parent / "zoo_configs"

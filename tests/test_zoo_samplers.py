@@ -11,7 +11,7 @@ optuna = pytest.importorskip("optuna")
 from rl_zoo3 import hyperparams_opt  # noqa: E402
 from stable_baselines3 import PPO  # noqa: E402
 
-from sb3_worldvln import zoo  # noqa: E402
+from sb3_worldvln.commands import zoo  # noqa: E402
 
 CONFIGS = Path(__file__).resolve().parent.parent / "zoo_configs"
 

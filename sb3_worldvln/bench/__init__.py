@@ -12,7 +12,7 @@ BENCHMARKS: dict[str, tuple[str, str]] = {
     "render": ("sb3_worldvln.bench.render", "renderer frames/s against the numpy reference"),
     "env": ("sb3_worldvln.bench.env", "batched vs Dummy vs Subproc VecEnv segments/s"),
     "policy": ("sb3_worldvln.bench.policy", "WorldVLN policy ms per decision segment, segments/s by preset, batch"),
-    "grpo": ("sb3_worldvln.grpo.bench", "GRPO vs PPO throughput; advantage-mode x KL ablation"),
+    "grpo": ("sb3_worldvln.bench.grpo", "GRPO vs PPO throughput; advantage-mode x KL ablation"),
     "highway": ("sb3_worldvln.bench.highway", "GRPO + WorldVLN vs PPO on the highway-env tasks, SR per instruction"),
 }
 

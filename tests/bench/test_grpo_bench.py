@@ -5,7 +5,7 @@ import pytest
 
 pytest.importorskip("sb3_worldvln.envs.vec_env")
 
-from sb3_worldvln.grpo import bench  # noqa: E402
+from sb3_worldvln.bench import grpo as bench  # noqa: E402
 
 
 @pytest.mark.slow

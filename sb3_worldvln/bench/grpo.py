@@ -5,7 +5,7 @@
   training, timed separately.
 * ``--what ablation``: GRPO from one starting point (``--init``: any SB3 zip whose ``policy`` fits,
   e.g. a stage-1 model of ``--preset``) for every advantage mode x KL coefficient, with the
-  comparison's other GRPO settings (:class:`~sb3_worldvln.compare.CompareConfig`); SR and NE on fixed
+  comparison's other GRPO settings (:class:`~sb3_worldvln.experiments.compare.CompareConfig`); SR and NE on fixed
   val episodes before and after.
 """
 
@@ -107,7 +107,7 @@ def _ablation(args: argparse.Namespace) -> list[dict]:
                           progress=False, height=args.height, width=args.width).summary()
         return {"sr": result["sr"], "ne": result["ne"]}
 
-    from sb3_worldvln.compare import CompareConfig
+    from sb3_worldvln.experiments.compare import CompareConfig
 
     settings = {**CompareConfig().grpo_kwargs, "n_steps": args.n_steps}
     settings.pop("kl_coef")

@@ -8,7 +8,7 @@ read it), ``report.md``, ``results.json``, ``curves.png`` (validation SR against
 segments), ``frames.png`` (what the policy sees), ``trajectories.png`` (top-down paths) and
 ``language.json`` (the stage-1 and GRPO models' SR on Open-train and held-out phrasings of the same
 test episodes, printed beside their Fixed SR). It is a
-small :mod:`sb3_worldvln.compare` run; ``--full`` runs the full comparison behind docs/comparison.md's
+small :mod:`sb3_worldvln.experiments.compare` run; ``--full`` runs the full comparison behind docs/comparison.md's
 figures (every method, three seeds) and ``--smoke`` a seconds-long check of the whole pipeline.
 Interrupted runs resume: finished parts in ``--out`` are reused.
 """
@@ -24,10 +24,10 @@ import time
 import cv2
 import numpy as np
 
-from sb3_worldvln.compare import METHODS, CompareConfig, Comparison, format_report
 from sb3_worldvln.envs.aerial_vln import AerialVLNEnv
 from sb3_worldvln.envs.tasks import get_scene
 from sb3_worldvln.envs.topdown import AGENT_RGB, OTHER_RGB, REFERENCE_RGB, draw_topdown
+from sb3_worldvln.experiments.compare import METHODS, CompareConfig, Comparison, format_report
 from sb3_worldvln.io import atomic_write_png, atomic_write_text
 
 SUITES = ("uavflow", "indoor")
