@@ -26,8 +26,8 @@ import time
 import numpy as np
 import torch
 
-from sb3_worldvln.commands.sft import model_override
 from sb3_worldvln.io import atomic_write_text
+from sb3_worldvln.model.config import model_override
 from sb3_worldvln.sft.data import DemoData
 from sb3_worldvln.sft.train import SFTConfig, Trainer
 

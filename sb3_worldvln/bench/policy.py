@@ -28,10 +28,9 @@ import torch
 from gymnasium import spaces
 
 from sb3_worldvln.bench.common import best_rate, print_table, write_json
-from sb3_worldvln.commands.sft import model_override
 from sb3_worldvln.envs.config import InterfaceConfig
 from sb3_worldvln.envs.spaces import action_space, observation_space
-from sb3_worldvln.model.config import PRESETS
+from sb3_worldvln.model.config import PRESETS, model_override
 from sb3_worldvln.policy import WorldVLNPolicy
 
 

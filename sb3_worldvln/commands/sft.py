@@ -8,35 +8,14 @@ Example (the CPU default preset, 10 minutes of training, a final 100-episode val
 from __future__ import annotations
 
 import argparse
-import ast
 import os
 
 from sb3_worldvln.errors import UsageError
 from sb3_worldvln.evaluation import SUITE_ALIASES
 
 
-def model_override(item: str) -> tuple[str, object]:
-    """argparse type of ``--model``: ``"codebook='per_scale'"`` -> ``("codebook", "per_scale")``.
-
-    The value is a Python literal (strings need quotes); the name must be a :class:`WorldVLNConfig` field.
-    """
-    from sb3_worldvln.model.config import WorldVLNConfig
-
-    name, sep, value = (part.strip() for part in item.partition("="))
-    if not sep:
-        raise argparse.ArgumentTypeError(f"model override {item!r} is not name=value")
-    valid = WorldVLNConfig.field_names()
-    if name not in valid:
-        raise argparse.ArgumentTypeError(f"model override {item!r}: {name!r} is not a WorldVLNConfig field; "
-                                         f"valid: {', '.join(valid)}")
-    try:
-        return name, ast.literal_eval(value)
-    except (ValueError, SyntaxError):
-        raise argparse.ArgumentTypeError(f"model override {item!r}: {value!r} is not a Python literal "
-                                         "(quote strings: codebook='per_scale')") from None
-
-
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from sb3_worldvln.model.config import model_override
     from sb3_worldvln.sft.demos import DemoSpec
     from sb3_worldvln.sft.train import LR_SCHEDULES, SFTConfig
 

@@ -7,6 +7,8 @@ K = 8; the SB3 policy fills the space-derived fields (image size, K, A, ...) fro
 
 from __future__ import annotations
 
+import argparse
+import ast
 from dataclasses import asdict, dataclass, fields, replace
 
 ACTION_HEADS = ("categorical", "gaussian")
@@ -413,6 +415,28 @@ def config_with(config: WorldVLNConfig, **changes) -> WorldVLNConfig:
     if "scales" not in changes and any(k in changes for k in ("height", "width", "spatial_downsample")):
         changes["scales"] = None
     return replace(config, **changes)
+
+
+def model_override(item: str) -> tuple[str, object]:
+    """argparse type of ``--model NAME=VALUE`` (``sft``, ``bench policy``): ``"codebook='per_scale'"`` ->
+    ``("codebook", "per_scale")``.
+
+    The value is a Python literal (strings need quotes); the name must be a :class:`WorldVLNConfig` field.
+
+    :raises argparse.ArgumentTypeError: naming the item and what is valid, which argparse prints as one line.
+    """
+    name, sep, value = (part.strip() for part in item.partition("="))
+    if not sep:
+        raise argparse.ArgumentTypeError(f"model override {item!r} is not name=value")
+    valid = WorldVLNConfig.field_names()
+    if name not in valid:
+        raise argparse.ArgumentTypeError(f"model override {item!r}: {name!r} is not a WorldVLNConfig field; "
+                                         f"valid: {', '.join(valid)}")
+    try:
+        return name, ast.literal_eval(value)
+    except (ValueError, SyntaxError):
+        raise argparse.ArgumentTypeError(f"model override {item!r}: {value!r} is not a Python literal "
+                                         "(quote strings: codebook='per_scale')") from None
 
 
 def _default_scales(side: int) -> tuple[int, ...]:
