@@ -141,7 +141,7 @@ def evaluate(policy: Policy, suite: str, split: str = "test", instructions: str 
     model_space = getattr(getattr(policy, "model", None), "observation_space", None)
     if model_space is not None and model_space != observation_space(config):
         raise ValueError(f"the model's observation space {model_space} is not the env's {observation_space(config)}; "
-                         "build the env from the model (sb3_worldvln.envs.spaces.interface_fields)")
+                         "build the env from the model (sb3_worldvln.commands.eval.model_env_config)")
     n_envs = max(1, min(n_envs, len(ids)))
     core = SimulatorCore(config, n_envs, split=split, instructions=instructions)
     result = EvalResult(suite, split, instructions, name or getattr(policy, "name", type(policy).__name__))
