@@ -27,9 +27,9 @@ import numpy as np
 import torch
 
 from sb3_worldvln.io import atomic_write_text
+from sb3_worldvln.model.config import model_override
 from sb3_worldvln.sft.data import DemoData
 from sb3_worldvln.sft.train import SFTConfig, Trainer
-from sb3_worldvln.sft_cli import model_override
 
 
 def parse_variant(text: str) -> dict:
