@@ -1,6 +1,7 @@
 """``sb3-worldvln compare``: WorldVLN against direct mapping and PPO at equal environment-step budgets.
 
-Methods (:data:`METHODS`), each run once per seed on the same oracle demonstrations:
+Methods (:data:`METHOD_TABLE`, one :class:`Method` row each), each run once per seed on the same
+oracle demonstrations:
 
 * ``sft``: WorldVLN stage 1 only (autoregressive world-action model).
 * ``sft_grpo``: the same, then Action-aware GRPO.
@@ -20,7 +21,8 @@ time per method is reported beside it. Stage-1 time budgets are in minutes (``sf
 
 Everything is written under ``out``: ``demos/``, ``runs/<method>/seed<k>/`` (``model.zip``,
 ``result.json``; a finished run is never repeated, so an interrupted comparison resumes),
-``results.json``, ``report.md`` and ``curves.png`` (validation SR against environment segments).
+``results.json``, ``report.md`` and ``curves.png`` (validation SR against environment segments;
+the report itself is :mod:`sb3_worldvln.compare_report`).
 """
 
 from __future__ import annotations
@@ -30,24 +32,82 @@ import json
 import os
 import time
 from dataclasses import asdict, dataclass, field
-from typing import Any
 
-import numpy as np
+from sb3_worldvln.compare_report import curves_png, format_report, summarise
+from sb3_worldvln.io import atomic_save_model, atomic_write_bytes, atomic_write_text
 
-from sb3_worldvln.io import atomic_save_model, atomic_write_text
-
-METHODS = ("sft", "sft_grpo", "fullseq_sft", "fullseq_grpo", "direct_sft", "direct_grpo", "ppo_mlp",
-           "ppo_mlp_bc", "ppo_worldvln")
-# Stage-1 variant of each WorldVLN method: the model overrides that make it.
+# Stage-1 world-model variants: the model overrides that make each.
 STAGE1 = {"wam": {}, "fullseq": {"full_sequence": True}, "direct": {"direct_mapping": True}}
-_METHOD_STAGE1 = {"sft": "wam", "sft_grpo": "wam", "ppo_worldvln": "wam", "fullseq_sft": "fullseq",
-                  "fullseq_grpo": "fullseq", "direct_sft": "direct", "direct_grpo": "direct"}
-LABELS = {
-    "sft": "WorldVLN SFT", "sft_grpo": "WorldVLN SFT + GRPO", "fullseq_sft": "Full-sequence SFT",
-    "fullseq_grpo": "Full-sequence SFT + GRPO", "direct_sft": "Direct mapping SFT",
-    "direct_grpo": "Direct mapping SFT + GRPO", "ppo_mlp": "PPO MultiInputPolicy",
-    "ppo_mlp_bc": "PPO MultiInputPolicy (BC init)", "ppo_worldvln": "PPO WorldVLNPolicy (SFT init)",
-}
+LEARNERS = ("grpo", "ppo")
+# Budget rules: how a method spends demo segments + rl_timesteps, as (demo segments, rl_timesteps) ->
+# (environment segments spent before RL, segments of RL): the demonstrations only (no RL), the
+# demonstrations then rl_timesteps of RL, or all of it in RL (from scratch).
+BUDGETS = {"demos": lambda demo, rl: (demo, 0), "demos_then_rl": lambda demo, rl: (demo, rl),
+           "all_rl": lambda demo, rl: (0, demo + rl)}
+
+
+@dataclass(frozen=True)
+class Method:
+    """One method of the comparison: what it starts from, what continues it, and its budget.
+
+    :param name: its key in ``--methods``, ``runs/<name>/`` and the result files.
+    :param label: its row in the report and its line on the curves.
+    :param stage1: what it starts from: a world-model variant of :data:`STAGE1` (stage 1 on the
+        demonstrations; the learner then runs ``WorldVLNPolicy`` from that checkpoint), ``"bc"`` (the
+        learner's ``MultiInputPolicy`` behaviour-cloned on the demonstrations) or ``None``
+        (``MultiInputPolicy`` from scratch).
+    :param learner: the RL algorithm that continues it, ``"grpo"`` or ``"ppo"``; ``None`` evaluates the
+        stage-1 model itself.
+    :param budget: a rule of :data:`BUDGETS`: the one its stage 1 and learner spend (checked), so that
+        every method's environment segments are counted alike.
+    """
+
+    name: str
+    label: str
+    stage1: str | None
+    learner: str | None
+    budget: str
+
+    def __post_init__(self) -> None:
+        if self.stage1 not in (*STAGE1, "bc", None):
+            raise ValueError(f"Method {self.name!r}: stage1={self.stage1!r} is not valid; choose from "
+                             f"{(*STAGE1, 'bc', None)}")
+        if self.learner not in (*LEARNERS, None):
+            raise ValueError(f"Method {self.name!r}: learner={self.learner!r} is not valid; choose from "
+                             f"{(*LEARNERS, None)}")
+        if self.learner is None and not self.world_model:
+            raise ValueError(f"Method {self.name!r}: learner=None evaluates a stage-1 world model, so stage1 "
+                             f"must be one of {tuple(STAGE1)}, not {self.stage1!r}")
+        spent = "demos" if self.learner is None else "all_rl" if self.stage1 is None else "demos_then_rl"
+        if self.budget != spent:
+            raise ValueError(f"Method {self.name!r}: budget={self.budget!r} is not what stage1={self.stage1!r} "
+                             f"and learner={self.learner!r} spend; use budget={spent!r}")
+
+    @property
+    def world_model(self) -> bool:
+        """Whether it starts from a stage-1 world-model checkpoint (and runs ``WorldVLNPolicy``)."""
+        return self.stage1 in STAGE1
+
+    def segments(self, demo_segments: int, rl_timesteps: int) -> tuple[int, int]:
+        """(environment segments spent before RL, segments of RL) under :attr:`budget`."""
+        return BUDGETS[self.budget](demo_segments, rl_timesteps)
+
+
+# The methods compare runs, in the report's order. Adding a method is adding a row.
+METHOD_TABLE = (
+    Method("sft", "WorldVLN SFT", stage1="wam", learner=None, budget="demos"),
+    Method("sft_grpo", "WorldVLN SFT + GRPO", stage1="wam", learner="grpo", budget="demos_then_rl"),
+    Method("fullseq_sft", "Full-sequence SFT", stage1="fullseq", learner=None, budget="demos"),
+    Method("fullseq_grpo", "Full-sequence SFT + GRPO", stage1="fullseq", learner="grpo", budget="demos_then_rl"),
+    Method("direct_sft", "Direct mapping SFT", stage1="direct", learner=None, budget="demos"),
+    Method("direct_grpo", "Direct mapping SFT + GRPO", stage1="direct", learner="grpo", budget="demos_then_rl"),
+    Method("ppo_mlp", "PPO MultiInputPolicy", stage1=None, learner="ppo", budget="all_rl"),
+    Method("ppo_mlp_bc", "PPO MultiInputPolicy (BC init)", stage1="bc", learner="ppo", budget="demos_then_rl"),
+    Method("ppo_worldvln", "PPO WorldVLNPolicy (SFT init)", stage1="wam", learner="ppo", budget="demos_then_rl"),
+)
+METHODS_BY_NAME = {m.name: m for m in METHOD_TABLE}
+METHODS = tuple(METHODS_BY_NAME)  # the names: --methods' choices and CompareConfig.methods' default
+LABELS = {m.name: m.label for m in METHOD_TABLE}
 
 
 @dataclass
@@ -220,66 +280,69 @@ class Comparison:
             curve.append([offset + model.num_timesteps, self._evaluate(model, "val", config.curve_episodes)["sr"]])
         return curve
 
-    # ------------------------------------------------------------------------------------ runs
-    def run_method(self, method: str, seed: int, demo_segments: int) -> dict:
-        """Train and evaluate one method for one seed (or read its finished result)."""
-        import torch
+    def _learner(self, method: Method, seed: int, init: str | None):
+        """The RL model of ``method`` on a fresh env of ``seed``, started as its stage 1 says: the
+        stage-1 weights of ``init``, behaviour cloning, or nothing."""
         from stable_baselines3 import PPO
 
         from sb3_worldvln.grpo import GRPO
-        from sb3_worldvln.policy import WorldVLNPolicy
 
-        run_dir = os.path.join(self.out, "runs", method, f"seed{seed}")
+        config = self.config
+        algorithm, kwargs = {"grpo": (GRPO, config.grpo_kwargs), "ppo": (PPO, config.ppo_kwargs)}[method.learner]
+        env = self._env(seed)
+        if method.world_model:
+            from sb3_worldvln.policy import WorldVLNPolicy
+
+            model = algorithm(WorldVLNPolicy, env, seed=seed, device="cpu",
+                              policy_kwargs=self._policy_kwargs(method.stage1), **kwargs)
+            model.set_parameters(init, exact_match=False)
+            return model
+        from sb3_worldvln.mlp_baseline import MLP_POLICY_KWARGS
+
+        model = algorithm("MultiInputPolicy", env, seed=seed, device="cpu", policy_kwargs=MLP_POLICY_KWARGS, **kwargs)
+        if method.stage1 == "bc":
+            from sb3_worldvln.bc import behaviour_clone
+            from sb3_worldvln.sft import DemoData
+
+            behaviour_clone(model, DemoData(self.demo_dir), config.bc_seconds, seed=seed, progress=self.progress)
+        return model
+
+    # ------------------------------------------------------------------------------------ runs
+    def run_method(self, name: str, seed: int, demo_segments: int) -> dict:
+        """Train and evaluate the method ``name`` (of :data:`METHODS`) for one seed (or read its finished
+        result)."""
+        import torch
+
+        run_dir = os.path.join(self.out, "runs", name, f"seed{seed}")
         result_path = os.path.join(run_dir, "result.json")
         if os.path.exists(result_path):
             with open(result_path) as f:
                 return json.load(f)
         os.makedirs(run_dir, exist_ok=True)
-        config = self.config
-        variant = _METHOD_STAGE1.get(method)
+        config, method = self.config, METHODS_BY_NAME[name]
         # Stage 1 is shared by the methods of a variant; its training time is added to each of them.
-        init, stage1_seconds = self._stage1(variant, seed) if variant is not None else (None, 0.0)
+        init, stage1_seconds = self._stage1(method.stage1, seed) if method.world_model else (None, 0.0)
         torch.manual_seed(seed)
         start, self.eval_seconds = time.perf_counter(), 0.0
-        if method.endswith("_sft") or method == "sft":
+        offset, timesteps = method.segments(demo_segments, config.rl_timesteps)
+        if method.learner is None:
             from sb3_worldvln.checkpoints import load_model
 
             model = load_model(init)
-            curve = [[demo_segments, self._evaluate(model, "val", config.curve_episodes)["sr"]]]
-            env_segments = demo_segments
+            curve = [[offset, self._evaluate(model, "val", config.curve_episodes)["sr"]]]
+            env_segments = offset
         else:
-            env = self._env(seed)
-            if method.endswith("_grpo"):
-                model = GRPO(WorldVLNPolicy, env, seed=seed, device="cpu", policy_kwargs=self._policy_kwargs(variant),
-                             **config.grpo_kwargs)
-                model.set_parameters(init, exact_match=False)
-            elif method == "ppo_worldvln":
-                model = PPO(WorldVLNPolicy, env, seed=seed, device="cpu", policy_kwargs=self._policy_kwargs(variant),
-                            **config.ppo_kwargs)
-                model.set_parameters(init, exact_match=False)
-            else:
-                from sb3_worldvln.mlp_baseline import MLP_POLICY_KWARGS
-
-                model = PPO("MultiInputPolicy", env, seed=seed, device="cpu", policy_kwargs=MLP_POLICY_KWARGS,
-                            **config.ppo_kwargs)
-            # From scratch, the demonstrations' share of the budget goes to RL as well.
-            offset, timesteps = (0, demo_segments + config.rl_timesteps) if method == "ppo_mlp" else (
-                demo_segments, config.rl_timesteps)
-            if method == "ppo_mlp_bc":
-                from sb3_worldvln.bc import behaviour_clone
-                from sb3_worldvln.sft import DemoData
-
-                behaviour_clone(model, DemoData(self.demo_dir), config.bc_seconds, seed=seed, progress=self.progress)
-            self._log(f"{method}, seed {seed}: RL for {timesteps} segments")
+            model = self._learner(method, seed, init)
+            self._log(f"{name}, seed {seed}: RL for {timesteps} segments")
             curve = self._rl(model, timesteps, offset)
             env_segments = offset + model.num_timesteps
         final = self._evaluate(model, config.eval_split, config.eval_episodes)
         atomic_save_model(model, os.path.join(run_dir, "model.zip"))
         wall = time.perf_counter() - start - self.eval_seconds + stage1_seconds
-        result = {"method": method, "seed": seed, "env_segments": int(env_segments), "curve": curve,
+        result = {"method": name, "seed": seed, "env_segments": int(env_segments), "curve": curve,
                   "wall_s": wall, **final}
         atomic_write_text(result_path, json.dumps(result, indent=1))
-        self._log(f"{method}, seed {seed}: {config.eval_split} SR {final['sr']:.1f}%")
+        self._log(f"{name}, seed {seed}: {config.eval_split} SR {final['sr']:.1f}%")
         return result
 
     def baselines(self) -> list[dict]:
@@ -298,133 +361,9 @@ class Comparison:
                   "results": results, "baselines": self.baselines()}
         report["summary"] = summarise(results)
         atomic_write_text(os.path.join(self.out, "results.json"), json.dumps(report, indent=1))
-        atomic_write_text(os.path.join(self.out, "report.md"), format_report(report))
-        plot_curves(results, os.path.join(self.out, "curves.png"))
+        atomic_write_text(os.path.join(self.out, "report.md"), format_report(report, LABELS))
+        atomic_write_bytes(os.path.join(self.out, "curves.png"), curves_png(results, LABELS))
         return report
-
-
-# --------------------------------------------------------------------------------------- report
-def summarise(results: list[dict]) -> dict:
-    """Per method: mean and standard deviation over seeds of SR, NE, nDTW and wall time, per-class SR,
-    and SR per seed (what :func:`claims` pairs)."""
-    by_method: dict[str, list[dict]] = {}
-    for r in results:
-        by_method.setdefault(r["method"], []).append(r)
-    summary = {}
-    for method, runs in by_method.items():
-        entry: dict[str, Any] = {"seeds": len(runs), "env_segments": runs[0]["env_segments"],
-                                 "sr_by_seed": {int(r["seed"]): float(r["sr"]) for r in runs}}
-        for key in ("sr", "ne", "ndtw", "wall_s"):
-            values = np.array([r[key] for r in runs], float)
-            entry[key] = float(values.mean())
-            entry[f"{key}_std"] = float(values.std())
-        classes = sorted({c for r in runs for c in r["classes"]})
-        entry["classes"] = {c: float(np.mean([r["classes"][c]["sr"] for r in runs if c in r["classes"]]))
-                            for c in classes}
-        summary[method] = entry
-    return summary
-
-
-def format_report(report: dict) -> str:
-    """Markdown tables: per method mean +- std over seeds, per-class SR, and the baselines."""
-    config, summary = report["config"], report["summary"]
-    lines = [
-        f"# Comparison on {config['suite']} ({config['eval_split']} split, {config['eval_episodes']} episodes)",
-        "",
-        f"Budget per method: {report['budget_segments']} environment segments ({report['demo_segments']} in "
-        f"{config['demo_episodes']} oracle demonstrations + {config['rl_timesteps']} RL); stage 1 "
-        f"{config['sft_minutes']:g} min per variant; preset `{config['preset']}`, {config['height']}x"
-        f"{config['width']} frames; seeds {list(config['seeds'])}; instructions: trained on "
-        f"{config.get('instructions', 'fixed')}, evaluated on {config.get('eval_instructions', 'fixed')}. "
-        "Mean +- std over seeds.",
-        "",
-        "| method | SR % | NE m | nDTW | env segments | wall time s |",
-        "|---|---|---|---|---|---|",
-    ]
-    for method in config["methods"]:
-        s = summary.get(method)
-        if s is None:
-            continue
-        lines.append(f"| {LABELS[method]} | {s['sr']:.1f} +- {s['sr_std']:.1f} | {s['ne']:.2f} +- {s['ne_std']:.2f} "
-                     f"| {s['ndtw']:.3f} | {s['env_segments']} | {s['wall_s']:.0f} |")
-    for b in report["baselines"]:
-        lines.append(f"| {b['policy']} (baseline) | {b['sr']:.1f} | {b['ne']:.2f} | {b['ndtw']:.3f} | - | - |")
-    classes = sorted({c for s in summary.values() for c in s["classes"]})
-    lines += ["", "SR % per class (mean over seeds):", "",
-              "| method | " + " | ".join(classes) + " |", "|---" * (len(classes) + 1) + "|"]
-    for method in config["methods"]:
-        if method in summary:
-            cells = [f"{summary[method]['classes'].get(c, float('nan')):.0f}" for c in classes]
-            lines.append(f"| {LABELS[method]} | " + " | ".join(cells) + " |")
-    lines += ["", *claims(summary), ""]
-    return "\n".join(lines)
-
-
-def claims(summary: dict) -> list[str]:
-    """The paper's three claims, judged on this run from the SR gaps paired by seed.
-
-    The methods of one seed share its demonstrations and, for GRPO against SFT, the stage-1 model
-    itself, while stage 1 alone varies by tens of points between seeds: unpaired spreads would hide
-    any gain. A claim is confirmed when the gap has the claimed sign in every seed and its mean exceeds
-    its standard deviation over seeds, not confirmed when the same holds the other way, mixed
-    otherwise; with fewer than two common seeds it is not judged.
-    """
-    checks = [("WAM beats direct mapping (SFT + GRPO)", "sft_grpo", "direct_grpo"),
-              ("WAM beats direct mapping (SFT)", "sft", "direct_sft"),
-              ("autoregressive beats full-sequence (SFT + GRPO)", "sft_grpo", "fullseq_grpo"),
-              ("GRPO adds over SFT", "sft_grpo", "sft")]
-    lines = ["Paper claims on this benchmark (SR gap paired by seed):", ""]
-    for text, a, b in checks:
-        if a not in summary or b not in summary:
-            continue
-        by_seed_a, by_seed_b = summary[a]["sr_by_seed"], summary[b]["sr_by_seed"]
-        gaps = np.array([by_seed_a[s] - by_seed_b[s] for s in sorted(set(by_seed_a) & set(by_seed_b))])
-        if len(gaps) < 2:
-            verdict = f"{len(gaps)} common seed{'s' * (len(gaps) != 1)}: not judged"
-            detail = f"gap {gaps[0]:+.1f}" if len(gaps) else "no common seed"
-        else:
-            detail = (f"gap {gaps.mean():+.1f} +- {gaps.std():.1f} over {len(gaps)} seeds, "
-                      f"positive in {(gaps > 0).sum()}")
-            if (gaps > 0).all() and gaps.mean() > gaps.std():
-                verdict = "confirmed"
-            elif (gaps < 0).all() and -gaps.mean() > gaps.std():
-                verdict = "not confirmed"
-            else:
-                verdict = "mixed"
-        lines.append(f"* {text}: **{verdict}** ({summary[a]['sr']:.1f} vs {summary[b]['sr']:.1f} SR; {detail})")
-    return lines
-
-
-def plot_curves(results: list[dict], path: str) -> None:
-    """Validation SR against environment segments, mean over seeds per method."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from sb3_worldvln.io import atomic_write_bytes
-
-    fig, ax = plt.subplots(figsize=(7, 4.5))
-    by_method: dict[str, list[list[list[float]]]] = {}
-    for r in results:
-        by_method.setdefault(r["method"], []).append(r["curve"])
-    for method, curves in by_method.items():
-        n = min(len(c) for c in curves)
-        steps = np.mean([[p[0] for p in c[:n]] for c in curves], 0)
-        sr = np.mean([[p[1] for p in c[:n]] for c in curves], 0)
-        sft_only = method == "sft" or method.endswith("_sft")
-        ax.plot(steps, sr, marker="*" if sft_only else "o", markersize=12 if sft_only else 5, label=LABELS[method])
-    ax.set_xlabel("environment segments")
-    ax.set_ylabel("validation SR %")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=7)
-    fig.tight_layout()
-    import io
-
-    buffer = io.BytesIO()
-    fig.savefig(buffer, format="png", dpi=120)
-    plt.close(fig)
-    atomic_write_bytes(path, buffer.getvalue())
 
 
 # ------------------------------------------------------------------------------------------ CLI
@@ -468,6 +407,6 @@ def run(args: argparse.Namespace) -> int:
                            instructions=args.instructions, eval_instructions=args.eval_instructions,
                            tokenizer=args.tokenizer)
     report = Comparison(config, args.out).run()
-    print("\n" + format_report(report))
+    print("\n" + format_report(report, LABELS))
     print(f"\nwrote {args.out}/report.md, results.json, curves.png")
     return 0

@@ -24,7 +24,8 @@ import time
 import cv2
 import numpy as np
 
-from sb3_worldvln.compare import METHODS, CompareConfig, Comparison, format_report
+from sb3_worldvln.compare import LABELS, METHODS, CompareConfig, Comparison
+from sb3_worldvln.compare_report import format_report
 from sb3_worldvln.envs.aerial_vln import AerialVLNEnv
 from sb3_worldvln.envs.tasks import get_scene
 from sb3_worldvln.envs.topdown import AGENT_RGB, OTHER_RGB, REFERENCE_RGB, draw_topdown
@@ -66,7 +67,7 @@ def run(args: argparse.Namespace) -> int:
     grpo = os.path.join(args.out, "runs", "sft_grpo", "seed0", "model.zip")
     shutil.copyfile(grpo, os.path.join(args.out, "model.zip"))
     _write_pictures(args.out)
-    print("\n" + format_report(report))
+    print("\n" + format_report(report, LABELS))
     print("\n" + format_language(report, language_rows(args.out, config)))
     print(f"\nwrote {args.out}/model.zip, report.md, results.json, curves.png, frames.png, trajectories.png "
           f"in {time.perf_counter() - start:.0f} s")

@@ -1,50 +1,60 @@
-"""The comparison's aggregation, verdicts and report, on hand-made results."""
+"""The comparison's method table and config."""
+
+import dataclasses
 
 import pytest
 
-from sb3_worldvln.compare import CompareConfig, claims, format_report, summarise
+from sb3_worldvln.compare import LABELS, METHOD_TABLE, METHODS, CompareConfig, Method
+from sb3_worldvln.compare_report import format_report, summarise
 
 
-def _result(method, seed, sr, ne=5.0, classes=None):
-    classes = classes or {"shift": {"n": 2, "sr": sr}}
-    return {"method": method, "seed": seed, "sr": sr, "ne": ne, "ndtw": 0.5, "wall_s": 10.0 * (seed + 1),
-            "env_segments": 100, "curve": [[0, 0.0], [100, sr]], "classes": classes}
+def test_the_table_holds_todays_methods_in_the_reports_order():
+    assert METHODS == ("sft", "sft_grpo", "fullseq_sft", "fullseq_grpo", "direct_sft", "direct_grpo", "ppo_mlp",
+                       "ppo_mlp_bc", "ppo_worldvln")
+    assert list(LABELS.values()) == [
+        "WorldVLN SFT", "WorldVLN SFT + GRPO", "Full-sequence SFT", "Full-sequence SFT + GRPO", "Direct mapping SFT",
+        "Direct mapping SFT + GRPO", "PPO MultiInputPolicy", "PPO MultiInputPolicy (BC init)",
+        "PPO WorldVLNPolicy (SFT init)"]
+    rows = {m.name: (m.stage1, m.learner, m.budget) for m in METHOD_TABLE}
+    assert rows["fullseq_sft"] == ("fullseq", None, "demos")
+    assert rows["direct_grpo"] == ("direct", "grpo", "demos_then_rl")
+    assert rows["ppo_mlp"] == (None, "ppo", "all_rl") and rows["ppo_mlp_bc"] == ("bc", "ppo", "demos_then_rl")
+    assert rows["ppo_worldvln"] == ("wam", "ppo", "demos_then_rl")
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        METHOD_TABLE[0].label = "renamed"
 
 
-def test_summary_is_mean_and_std_over_seeds():
-    summary = summarise([_result("sft", 0, 10.0), _result("sft", 1, 30.0), _result("ppo_mlp", 0, 5.0)])
-    assert summary["sft"]["sr"] == 20.0 and summary["sft"]["sr_std"] == 10.0  # population std of 10, 30
-    assert summary["sft"]["seeds"] == 2 and summary["sft"]["wall_s"] == 15.0
-    assert summary["sft"]["classes"] == {"shift": 20.0} and summary["sft"]["sr_by_seed"] == {0: 10.0, 1: 30.0}
-    assert summary["ppo_mlp"]["sr_std"] == 0.0
+def test_every_budget_rule_spends_demo_segments_plus_rl_timesteps():
+    by_name = {m.name: m for m in METHOD_TABLE}
+    assert by_name["sft"].segments(400, 64) == (400, 0)  # the demonstrations only: left of the others
+    assert by_name["sft_grpo"].segments(400, 64) == (400, 64)
+    assert by_name["ppo_mlp_bc"].segments(400, 64) == (400, 64)
+    assert by_name["ppo_mlp"].segments(400, 64) == (0, 464)  # from scratch: all of it in RL
+    assert [m.name for m in METHOD_TABLE if m.world_model] == ["sft", "sft_grpo", "fullseq_sft", "fullseq_grpo",
+                                                              "direct_sft", "direct_grpo", "ppo_worldvln"]
 
 
-def test_claims_pair_the_gaps_by_seed():
-    def summary(a, b):
-        return {"sft_grpo": {"sr": sum(a) / len(a), "sr_by_seed": dict(enumerate(a))},
-                "sft": {"sr": sum(b) / len(b), "sr_by_seed": dict(enumerate(b))}}
-
-    # Seed spreads of 15 points, but GRPO is 3-5 points above its own start in every seed.
-    assert "**confirmed**" in claims(summary([23, 38, 53], [20, 34, 48]))[-1]
-    assert "gap +4.0 +- 0.8 over 3 seeds, positive in 3" in claims(summary([23, 38, 53], [20, 34, 48]))[-1]
-    assert "**mixed**" in claims(summary([20, 40, 50], [20.5, 30, 40]))[-1]  # one seed lower
-    assert "**mixed**" in claims(summary([20.5, 30.5, 52], [20, 30, 40]))[-1]  # one big gap: mean 4.3 < std 5.4
-    assert "**not confirmed**" in claims(summary([10, 12, 14], [20, 21, 25]))[-1]
-    assert len(claims({"sft": {"sr": 1, "sr_by_seed": {0: 1}}})) == 2  # only the header: no pair to judge
-    assert "1 common seed: not judged** (30.0 vs 20.0 SR; gap +10.0)" in claims(summary([30], [20]))[-1]
-    apart = {"sft_grpo": {"sr": 30, "sr_by_seed": {0: 30}}, "sft": {"sr": 20, "sr_by_seed": {1: 20}}}
-    assert "0 common seeds: not judged" in claims(apart)[-1]
+def test_a_row_that_breaks_the_table_says_what_is_valid():
+    with pytest.raises(ValueError, match=r"Method 'x': stage1='vae' is not valid; choose from \('wam'"):
+        Method("x", "X", stage1="vae", learner="grpo", budget="demos_then_rl")
+    with pytest.raises(ValueError, match=r"learner='sac' is not valid; choose from \('grpo', 'ppo', None\)"):
+        Method("x", "X", stage1="wam", learner="sac", budget="demos_then_rl")
+    with pytest.raises(ValueError, match="learner=None evaluates a stage-1 world model.*not 'bc'"):
+        Method("x", "X", stage1="bc", learner=None, budget="demos")
+    with pytest.raises(ValueError, match="budget='demos_then_rl' is not what stage1=None.*use budget='all_rl'"):
+        Method("x", "X", stage1=None, learner="grpo", budget="demos_then_rl")
+    assert Method("grpo_mlp", "GRPO MultiInputPolicy", stage1=None, learner="grpo", budget="all_rl").segments(4, 8) == (
+        0, 12)
 
 
-def test_report_lists_methods_baselines_and_budget():
-    config = CompareConfig(methods=("sft", "ppo_mlp"), seeds=(0, 1))
-    results = [_result("sft", 0, 10.0), _result("sft", 1, 30.0), _result("ppo_mlp", 0, 5.0), _result("ppo_mlp", 1, 7.0)]
-    report = {"config": vars(config), "demo_segments": 400, "budget_segments": 400 + config.rl_timesteps,
-              "results": results, "summary": summarise(results),
-              "baselines": [{"policy": "hover", "sr": 0.0, "ne": 9.0, "ndtw": 0.1}]}
-    text = format_report(report)
-    assert "| WorldVLN SFT | 20.0 +- 10.0 |" in text and "| PPO MultiInputPolicy | 6.0 +- 1.0 |" in text
-    assert "| hover (baseline) | 0.0 |" in text and f"{400 + config.rl_timesteps} environment segments" in text
+def test_report_rows_carry_the_tables_labels():
+    config = CompareConfig(methods=("sft", "ppo_mlp"), seeds=(0,))
+    results = [{"method": m, "seed": 0, "sr": 10.0, "ne": 5.0, "ndtw": 0.5, "wall_s": 1.0, "env_segments": 100,
+                "curve": [[0, 10.0]], "classes": {}} for m in config.methods]
+    report = {"config": dataclasses.asdict(config), "demo_segments": 40, "budget_segments": 40 + config.rl_timesteps,
+              "summary": summarise(results), "baselines": []}
+    text = format_report(report, LABELS)
+    assert "| WorldVLN SFT | 10.0 +- 0.0 |" in text and "| PPO MultiInputPolicy | 10.0 +- 0.0 |" in text
 
 
 def test_config_rejects_bad_values():
