@@ -18,7 +18,8 @@ Ray: a process that has not called ``ray.init`` gets one here: ``address=None`` 
 with ``num_cpus`` CPUs, ``address="auto"`` (or ``"ray://host:10001"``, ``"host:6379"``) attaches to a
 running cluster (``ray start --head`` on one node, ``ray start --address=HEAD:6379`` on the others;
 every node needs sb3-worldvln installed). The dashboard is off and the actors' output is not copied to
-the driver. ``close()`` shuts Ray down only if it started it.
+the driver. ``close()`` ends the actors, and calls ``ray.shutdown()`` only if this env called ``ray.init``
+(which stops a local instance it started, and only disconnects from a cluster).
 
 A call that fails in an env (a bad action, an unknown attribute) raises the env's own exception. An
 actor that dies raises :class:`RayWorkerError` naming it and its sub-envs; one that does not answer
@@ -187,7 +188,8 @@ class RayVecEnv(VecEnv):
         return obs, rewards, dones, infos
 
     def close(self) -> None:
-        """Close every actor's env, end the actors (and Ray, if this env started it); idempotent."""
+        """Close every actor's env and end the actors (and ``ray.shutdown()`` if this env called
+        ``ray.init``); idempotent, and bounded in time even when an actor is dead or stuck."""
         if self._closed:
             return
         self._closed = True

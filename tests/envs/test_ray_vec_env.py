@@ -2,6 +2,7 @@
 env, GRPO's groups inside one actor, PPO and GRPO learning through it, and actors that die or hang."""
 
 import functools
+import subprocess
 import sys
 import time
 
@@ -188,6 +189,24 @@ def test_a_dead_actor_or_a_hung_one_is_a_clear_error_within_the_bound():
 def test_a_factory_that_builds_no_vec_env_is_named():
     with pytest.raises(RayWorkerError, match="actor 0 .* died during start: .*must return an SB3 VecEnv"):
         RayVecEnv([_cartpole], **QUARTER)
+
+
+def test_a_driver_attaches_to_a_running_cluster_by_address_and_leaves_it_running():
+    # A second driver process, as on a cluster node: RayVecEnv(address=...) joins this module's instance.
+    code = (
+        "import functools, gymnasium as gym, numpy as np, ray\n"
+        "from stable_baselines3.common.vec_env import DummyVecEnv\n"
+        "from sb3_worldvln.envs.ray_vec_env import RayVecEnv\n"
+        "make = functools.partial(DummyVecEnv, [functools.partial(gym.make, 'CartPole-v1')] * 2)\n"
+        f"env = RayVecEnv([make], address={ray.get_runtime_context().gcs_address!r}, actor_options={{'num_cpus': 0}})\n"
+        "assert env.num_envs == 2 and env.reset().shape == (2, 4)\n"
+        "env.step(np.zeros(2, np.int64))\n"
+        "env.close()\n"
+        "assert not ray.is_initialized()\n"
+    )
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=90)
+    assert result.returncode == 0, result.stderr[-2000:]
+    assert ray.cluster_resources()["CPU"] == 2  # the cluster is still up for this driver
 
 
 def _worldvln_policy():
