@@ -165,6 +165,9 @@ def test_a_dead_actor_or_a_hung_one_is_a_clear_error_within_the_bound():
                     **QUARTER)
     try:
         env.reset()
+        env.set_attr("marker", 7, indices=[1])
+        assert env.get_attr("marker", indices=[1]) == [7]
+        assert env.env_is_wrapped(gym.wrappers.TimeLimit) == [True, True]
         env.timeout_s = 2
         ray.kill(env._actors[1])
         start = time.monotonic()
