@@ -127,16 +127,18 @@ class RayVecEnv(VecEnv):
         # Placeholder slices until the specs say how many sub-envs each actor holds (for error messages).
         self.actor_slices = [slice(0, 0)] * len(self._actors)
         try:
-            specs = self._gather([actor.spec.remote() for actor in self._actors], "start",
-                                 timeout_s=start_timeout_s)
-            self._check_specs(specs, group_size)
+            self._start(start_timeout_s, group_size)
         except BaseException:
-            self.close()
+            self.close()  # no actor outlives a failed construction
             raise
-        sizes = [spec["num_envs"] for spec in specs]
-        starts = np.cumsum([0, *sizes]).tolist()
+
+    def _start(self, start_timeout_s: float, group_size: int | None) -> None:
+        """Wait for the actors' envs, check them, and set up the VecEnv over all their sub-envs."""
+        specs = self._gather([actor.spec.remote() for actor in self._actors], "start", timeout_s=start_timeout_s)
+        self._check_specs(specs, group_size)
+        starts = np.cumsum([0, *(spec["num_envs"] for spec in specs)]).tolist()
         #: actor a holds the global sub-envs ``actor_slices[a]``.
-        self.actor_slices = [slice(starts[a], starts[a + 1]) for a in range(len(sizes))]
+        self.actor_slices = [slice(starts[a], starts[a + 1]) for a in range(len(specs))]
         exact = [spec["supports_exact_reset"] for spec in specs]
         # GRPO reads this on the VecEnv itself; None lets it ask the sub-envs (get_attr) instead.
         self.supports_exact_reset = True if all(e is True for e in exact) else (
