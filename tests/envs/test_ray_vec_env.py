@@ -212,6 +212,13 @@ def test_a_driver_attaches_to_a_running_cluster_by_address_and_leaves_it_running
     assert ray.cluster_resources()["CPU"] == 2  # the cluster is still up for this driver
 
 
+def test_without_ray_the_error_names_the_extra(monkeypatch):
+    monkeypatch.setitem(sys.modules, "ray", None)  # what `import ray` sees where it is not installed
+    with pytest.raises(ImportError, match=r"^RayVecEnv needs Ray, which is not installed: "
+                                          r"pip install 'sb3-worldvln\[ray\]'$"):
+        RayVecEnv([_cartpole])
+
+
 def _worldvln_policy():
     from sb3_worldvln.policy import WorldVLNPolicy
 
