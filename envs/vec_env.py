@@ -24,7 +24,8 @@ class AerialVLNVecEnv(VecEnv):
     sub-env in a single renderer call. SB3 contract: finished sub-envs auto-reset (with a fresh train
     episode drawn from their RNG, like DummyVecEnv), ``infos[i]["terminal_observation"]`` holds the
     last observation and ``"TimeLimit.truncated"`` marks truncations; ``seed`` and ``set_options``
-    apply to the next ``reset()``; ``reset_infos`` holds the infos of the last resets.
+    apply to the next ``reset()``; ``reset_infos`` holds the infos of the last resets;
+    ``env_method("reset", options=..., indices=[i])`` restarts sub-env i alone (evaluation's exact episodes).
 
     :param n_envs: number of sub-envs.
     :param suite, split, instructions, render_mode, config: as for
@@ -103,7 +104,7 @@ class AerialVLNVecEnv(VecEnv):
     def env_method(self, method_name: str, *method_args, indices: VecEnvIndices = None,
                    **method_kwargs) -> list:
         methods = {"get_episode": lambda i: self.core.slots[i].episode,
-                   "render": lambda i: render_overview(self.core, i)}
+                   "render": lambda i: render_overview(self.core, i), "reset": self._reset_one}
         if method_name not in methods:
             raise AttributeError(f"sub-env method {method_name!r} is not available; valid: {sorted(methods)}")
         return [methods[method_name](i, *method_args, **method_kwargs) for i in self._get_indices(indices)]
@@ -115,6 +116,14 @@ class AerialVLNVecEnv(VecEnv):
         return [render_overview(self.core, i) for i in range(self.num_envs)]
 
     # ----------------------------------------------------------------------------------- helpers
+
+    def _reset_one(self, i: int, *, seed: int | None = None, options: dict | None = None) -> tuple[dict, dict]:
+        """``env_method("reset", options=..., indices=[i])``: restart sub-env i alone, as
+        ``DummyVecEnv`` does through its sub-env's ``reset``; returns its observation and reset info."""
+        self.reset_infos[i] = self.core.reset_slots([i], [self._rng(i, seed)], [options])[0]
+        self._episode_returns[i] = 0
+        self._episode_lengths[i] = 0
+        return {k: v[0] for k, v in self.core.observations([i]).items()}, self.reset_infos[i]
 
     def _sub_attr(self, name: str, i: int) -> Any:
         if name == "render_mode":

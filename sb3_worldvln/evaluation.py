@@ -1,28 +1,30 @@
-"""Benchmark protocol: run a policy over a fixed split and report paper-style tables.
+"""Benchmark protocol of the drone suites: run a policy over a fixed split and report paper-style tables.
 
 UAV-Flow suite: SR (<= 3 m and <= 10 degrees), SR@1m, NE and nDTW per class, laid out like the
 paper's Table 1. IndoorUAV suite: SR (< 0.5 m and < 45 degrees) and NDTW per difficulty.
 
-A policy here is anything with ``act(obs, infos) -> actions``: ``obs`` the batched Dict observation,
-``infos`` the sub-envs' latest infos, actions ``(n, K, A)``. :class:`OraclePolicy`,
-:class:`HoverPolicy` and :class:`RandomPolicy` are the built-in baselines; :class:`SB3Policy` wraps
-any trained Stable-Baselines3 model.
+The episodes run through the env-agnostic loop :func:`~sb3_worldvln.episodes.run_episodes` on the
+batched ``AerialVLNVecEnv``; this module adds the suites' exact episode ids, builds each record from
+the drone env's final info (metrics, end poses) and lays out the tables. Policies are those of
+:mod:`sb3_worldvln.episodes` (``act(obs, infos) -> actions``): :class:`OraclePolicy`,
+:class:`HoverPolicy`, :class:`RandomPolicy` and :class:`SB3Policy` for a trained model.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Protocol
 
 import numpy as np
-from tqdm.auto import tqdm
 
 from sb3_worldvln.envs import metrics
 from sb3_worldvln.envs.config import EnvConfig
-from sb3_worldvln.envs.core import SimulatorCore
 from sb3_worldvln.envs.spaces import observation_space
 from sb3_worldvln.envs.tasks import INDOOR_DIFFICULTIES, UAVFLOW_CLASSES, episode_category, num_episodes
+from sb3_worldvln.episodes import BASELINES, HoverPolicy, OraclePolicy, Policy, RandomPolicy, SB3Policy, run_episodes
+
+__all__ = ["BASELINES", "EvalResult", "HoverPolicy", "OraclePolicy", "Policy", "RandomPolicy", "SB3Policy",
+           "balanced_order", "evaluate", "format_overview", "format_table"]
 
 SUITE_ALIASES = {"uavflow": "uavflow", "indoor": "indoor", "worldvln/UAVFlow-v0": "uavflow",
                  "worldvln/IndoorUAV-v0": "indoor"}
@@ -31,57 +33,6 @@ CLASS_TITLES = {
     "move": "Move", "shift": "Shift", "rotate": "Rotate", "surround": "Surround", "ascend_descend": "A/D",
     "easy": "Easy", "medium": "Medium", "hard": "Hard",
 }
-
-
-class Policy(Protocol):
-    def act(self, obs: dict[str, np.ndarray], infos: Sequence[dict]) -> np.ndarray: ...
-
-
-class OraclePolicy:
-    """The analytic expert (``info["expert_action"]``): the upper bound, 100% by construction."""
-
-    name = "oracle"
-
-    def act(self, obs, infos):
-        return np.stack([info["expert_action"] for info in infos])
-
-
-class HoverPolicy:
-    """Never moves: stops at once. Must stay near 0% SR on every suite."""
-
-    name = "hover"
-
-    def act(self, obs, infos):
-        return np.zeros((len(infos), *infos[0]["expert_action"].shape), np.float32)
-
-
-class RandomPolicy:
-    """Uniform random waypoints in [-1, 1]."""
-
-    name = "random"
-
-    def __init__(self, seed: int = 0) -> None:
-        self.rng = np.random.default_rng(seed)
-
-    def act(self, obs, infos):
-        shape = (len(infos), *infos[0]["expert_action"].shape)
-        return self.rng.uniform(-1.0, 1.0, shape).astype(np.float32)
-
-
-class SB3Policy:
-    """Any Stable-Baselines3 model (``model.predict``), deterministic by default."""
-
-    def __init__(self, model, deterministic: bool = True, name: str = "model") -> None:
-        self.model = model
-        self.deterministic = deterministic
-        self.name = name
-
-    def act(self, obs, infos):
-        actions, _ = self.model.predict(obs, deterministic=self.deterministic)
-        return np.asarray(actions, np.float32).reshape(len(infos), *infos[0]["expert_action"].shape)
-
-
-BASELINES = {"oracle": OraclePolicy, "hover": HoverPolicy, "random": RandomPolicy}
 
 
 @dataclass
@@ -143,27 +94,17 @@ def evaluate(policy: Policy, suite: str, split: str = "test", instructions: str 
         raise ValueError(f"the model's observation space {model_space} is not the env's {observation_space(config)}; "
                          "build the env from the model (sb3_worldvln.eval_cli.model_env_config)")
     n_envs = max(1, min(n_envs, len(ids)))
-    core = SimulatorCore(config, n_envs, split=split, instructions=instructions)
+    from sb3_worldvln.envs.vec_env import AerialVLNVecEnv  # here: SB3's VecEnv imports torch
+
+    # The env's own split stays "train", so that its auto-resets (of sub-envs with no episode left) draw
+    # train episodes; every evaluated episode names its split and id.
+    venv = AerialVLNVecEnv(n_envs, suite=suite, split="train", instructions=instructions, **env_config)
+    venv.seed(0)
     result = EvalResult(suite, split, instructions, name or getattr(policy, "name", type(policy).__name__))
-    rng = np.random.default_rng(0)  # never drawn from: every reset names its episode
-    pending = list(ids)
-    infos = core.reset_slots(list(range(n_envs)), [rng] * n_envs,
-                             [{"episode_id": pending.pop(0)} for _ in range(n_envs)])
-    running = set(range(n_envs))
-    bar = tqdm(total=len(ids), desc=f"eval {result.policy} {suite}/{split}", disable=not progress, unit="ep")
-    while running:
-        actions = core.check_actions(policy.act(core.observations(), infos))
-        _, terminated, truncated, infos = core.step(actions)
-        for i in sorted(running):
-            if terminated[i] or truncated[i]:
-                result.episodes.append(_record(infos[i], result.group_key))
-                bar.update(1)
-                if pending:
-                    infos[i] = core.reset_slots([i], [rng], [{"episode_id": pending.pop(0)}])[0]
-                else:
-                    running.discard(i)  # a finished slot idles in place; its steps are ignored
-    bar.close()
-    result.episodes.sort(key=lambda r: r["episode_id"])
+    records = run_episodes(policy, venv, [{"episode_id": i, "split": split, "instructions": instructions} for i in ids],
+                           extras=lambda info: _record(info, result.group_key), progress=progress,
+                           desc=f"eval {result.policy} {suite}/{split}")
+    result.episodes = sorted(records, key=lambda r: r["episode_id"])
     return result
 
 
