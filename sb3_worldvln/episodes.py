@@ -164,6 +164,18 @@ def run_episodes(policy: Policy, venv, episodes: int | Sequence[dict | None], *,
     return records  # type: ignore[return-value]
 
 
+def supports_exact_reset(venv) -> bool:
+    """Whether ``venv`` (or every sub-env) declares ``supports_exact_reset = True``: ``reset(options=
+    {"episode_id": i, "split": s})`` then rebuilds episode i of split s bit for bit."""
+    declared = getattr(venv.unwrapped, "supports_exact_reset", None)
+    if declared is None:
+        try:
+            declared = all(venv.get_attr("supports_exact_reset"))
+        except (AttributeError, NotImplementedError):
+            declared = False
+    return bool(declared)
+
+
 def _episode_options(episodes: int | Sequence[dict | None]) -> list[dict | None]:
     if isinstance(episodes, (int, np.integer)):
         if isinstance(episodes, bool) or episodes < 1:

@@ -17,6 +17,15 @@ the Fixed templates, the train half of the Open phrasings and the held-out half 
 the same episodes. The gap between the ``open`` and ``heldout`` rows is what the policy's language
 understanding does not carry over to new wording.
 
+Envs: ``--suite`` (or ``--env`` with a suite's id) runs the drone protocol below. ``--env`` also takes
+any other env id registered with gymnasium (the highway tasks ``worldvln/HighwayInstruct-v0`` and
+``worldvln/ParkingInstruct-v0``, or a user's env, see docs/custom_env.md): its episodes are ids
+``0 .. --episodes - 1`` of ``--split`` where the env has ``supports_exact_reset`` (else the episodes the
+seeded env resets to), and each row reports SR (``info["is_success"]``), the mean return, length and
+final ``distance_to_goal`` overall and per ``class_id``. Its instruction styles are reset options (the
+package's envs default to ``fixed,open,heldout``; a user's env gets none unless ``--instructions`` names
+some), and the package's envs are built from the model's spaces like the drone suites.
+
 JSON: ``rows`` maps each style (a file by its path) to its row: the mean over seeds (``sr``, ``sr_1m``,
 ``ne``, ``ndtw`` and ``classes``: class -> ``n``, ``sr``, ``sr_1m``, ``ne``, ``ndtw``), ``std`` the
 standard deviation over seeds, ``per_seed`` the summaries of each seed. The top level also holds the
@@ -33,9 +42,11 @@ from typing import Any
 
 import numpy as np
 
+from sb3_worldvln import episodes as loop
 from sb3_worldvln import evaluation as ev
 from sb3_worldvln.checkpoints import load_model
 from sb3_worldvln.distributions import DETERMINISTIC_MODES
+from sb3_worldvln.envs import AERIAL_VLN_IDS, HIGHWAY_IDS
 from sb3_worldvln.envs.instructions import STYLES, InstructionGrammar
 from sb3_worldvln.envs.spaces import interface_fields
 from sb3_worldvln.io import atomic_write_text
@@ -43,25 +54,36 @@ from sb3_worldvln.vocabulary import template_texts, warn_unknown_words
 
 SUITES = ("uavflow", "indoor")
 SPLITS = ("val", "test")
-METRICS = ("sr", "sr_1m", "position_ok", "yaw_ok", "ne", "ndtw", "sdtw")
-CLASS_METRICS = ("sr", "sr_1m", "position_ok", "yaw_ok", "ne", "ndtw")
 # Env config fields a user may set for a baseline; for a model they come from its spaces.
 ENV_FLAGS = ("height", "width", "context_frames", "segment_len", "max_segments")
 DEFAULT_STYLES = ("fixed", "open", "heldout")
+# The env ids this package registers; --env takes these and any other id registered with gymnasium.
+PACKAGE_IDS = (*AERIAL_VLN_IDS, *HIGHWAY_IDS)
+# Fields the package's non-drone envs take from a model's spaces (their config dataclasses' names).
+SPACE_FIELDS = ("height", "width", "context_frames", "instruction_len", "vocab_size", "tokenizer", "segment_len")
+# Overview columns of a non-drone env's report: summary key -> header.
+ENV_COLUMNS = {"sr": "SR %", "return": "Return", "length": "Steps", "distance_to_goal": "Distance (m)",
+               "goal_distance": "Distance (m)"}
+# Row key of an env run with its own instructions (no style reset option).
+ENV_DEFAULT_STYLE = "default"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--model", required=True,
                         help="path of an SB3 zip (GRPO, PPO or stage-1 SFT), or a baseline: "
                              f"{', '.join(ev.BASELINES)}")
-    parser.add_argument("--suite", default="uavflow", help=f"task suite: {' or '.join(SUITES)} (default: uavflow)")
+    parser.add_argument("--suite", default=None, help=f"task suite: {' or '.join(SUITES)} (default: uavflow)")
+    parser.add_argument("--env", default=None, metavar="ID",
+                        help=f"env id instead of --suite: {', '.join(PACKAGE_IDS)}, or any id registered with "
+                             "gymnasium (a user's env)")
     parser.add_argument("--split", default="test", help=f"episode split: {' or '.join(SPLITS)} (default: test)")
-    parser.add_argument("--instructions", nargs="+", default=list(DEFAULT_STYLES), metavar="STYLE",
+    parser.add_argument("--instructions", nargs="+", default=None, metavar="STYLE",
                         help="instruction styles, comma- or space-separated, each a row: fixed, open (the train "
                              "phrasings), heldout (phrasings no training run sees), mixed, or a YAML/JSON template "
-                             f"file (default: {','.join(DEFAULT_STYLES)})")
+                             f"file (default: {','.join(DEFAULT_STYLES)}; a user's env: its own)")
     parser.add_argument("--episodes", type=int, default=None,
-                        help="first N episodes of the split in class-balanced order (default: all)")
+                        help="first N episodes of the split in class-balanced order (default: all; required "
+                             "for an --env other than the suites)")
     parser.add_argument("--seeds", type=int, nargs="+", default=[0], help="seeds (default: 0)")
     parser.add_argument("--stochastic", action="store_true", help="sample the model's actions (default: mode)")
     parser.add_argument("--deterministic-mode", default=None, choices=DETERMINISTIC_MODES,
@@ -76,7 +98,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     for name in ENV_FLAGS:
         parser.add_argument(f"--{name.replace('_', '-')}", type=int, default=None,
-                            help="env config for a baseline (a model's spaces fix it)")
+                            help="env config of the package's envs for a baseline (a model's spaces fix it)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -87,25 +109,33 @@ def run(args: argparse.Namespace) -> int:
         if args.deterministic_mode is not None:
             _set_deterministic_mode(model, args.deterministic_mode)
         for style in args.instructions:
-            if style not in STYLES:  # a user's file: say which of its words the model cannot read
+            if style not in (*STYLES, ENV_DEFAULT_STYLE):  # a user's file: say which of its words the model cannot read
                 warn_unknown_words(model, template_texts(style), style)
     except (ValueError, FileNotFoundError) as err:
         print(f"sb3-worldvln eval: error: {err}")
         return 2
     name = args.model if model is None else os.path.splitext(os.path.basename(args.model))[0]
-    rows = {}
-    for style in args.instructions:
-        results = []
-        for seed in args.seeds:
-            policy = _policy(args, model, seed)
-            result = ev.evaluate(policy, args.suite, args.split, style, episodes=args.episodes, n_envs=args.n_envs,
-                                 progress=not args.no_progress, name=f"{name} s{seed}", **env_config)
-            results.append(result.summary())
-        rows[style] = combine(results, name, args.seeds)
-    report = {**rows[args.instructions[0]], "rows": rows}
+    if args.suite is None:
+        try:
+            rows = _env_rows(args, model, name, env_config)
+        except ValueError as err:  # the env refused a value: its message names it
+            print(f"sb3-worldvln eval: error: --env {args.env}: {err}")
+            return 2
+    else:
+        rows = {}
+        for style in args.instructions:
+            results = []
+            for seed in args.seeds:
+                policy = _policy(args, model, seed)
+                result = ev.evaluate(policy, args.suite, args.split, style, episodes=args.episodes,
+                                     n_envs=args.n_envs, progress=not args.no_progress, name=f"{name} s{seed}",
+                                     **env_config)
+                results.append(result.summary())
+            rows[style] = combine(results, name, args.seeds)
+    report = {**rows[next(iter(rows))], "rows": rows}
     mode = None if model is None else getattr(model.policy, "deterministic_mode", None)
     report.update(model=args.model, stochastic=bool(args.stochastic), env_config=env_config, deterministic_mode=mode)
-    text = format_report(report)
+    text = format_report(report) if args.suite is not None else format_env_report(report)
     print("\n" + text)
     if args.json:
         atomic_write_text(args.json, json.dumps(report, indent=2) + "\n")
@@ -115,11 +145,23 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _check_args(args: argparse.Namespace) -> None:
-    if args.suite not in SUITES:
-        raise ValueError(f"--suite {args.suite!r} is not valid; choose one of {SUITES}")
+    """Validate the arguments; resolves ``args.suite`` (None for a non-drone ``--env``) and ``args.instructions``."""
+    _resolve_env(args)
     if args.split not in SPLITS:
         raise ValueError(f"--split {args.split!r} is not valid; choose one of {SPLITS}")
-    args.instructions = parse_styles(args.instructions)
+    if args.instructions is not None:
+        args.instructions = parse_styles(args.instructions)
+    elif args.suite is not None or args.env in PACKAGE_IDS:
+        args.instructions = list(DEFAULT_STYLES)
+    else:
+        args.instructions = [ENV_DEFAULT_STYLE]
+    if args.suite is None and args.episodes is None:
+        raise ValueError(f"--env {args.env} has no fixed split size: pass --episodes N")
+    if args.suite is None and args.env not in PACKAGE_IDS:
+        given = [f"--{name.replace('_', '-')}" for name in ENV_FLAGS if getattr(args, name) is not None]
+        if given:
+            raise ValueError(f"{' '.join(given)} configure the package's envs; {args.env} is built with its "
+                             "registered kwargs")
     if args.episodes is not None and args.episodes < 1:
         raise ValueError(f"--episodes {args.episodes} must be >= 1")
     if args.n_envs < 1:
@@ -128,6 +170,24 @@ def _check_args(args: argparse.Namespace) -> None:
         raise ValueError(f"--seeds {args.seeds}: every seed must be in [0, 2**32) (NumPy's and torch's range)")
     if len(set(args.seeds)) != len(args.seeds):
         raise ValueError(f"--seeds {args.seeds} repeats a seed")
+
+
+def _resolve_env(args: argparse.Namespace) -> None:
+    """``--suite`` / ``--env`` -> ``args.suite`` (the drone suite, or None for another env) and ``args.env``."""
+    import gymnasium as gym
+
+    if args.env is not None and args.suite is not None:
+        raise ValueError(f"--env {args.env} and --suite {args.suite} both name the env; give one")
+    if args.env is None:
+        if (args.suite or "uavflow") not in SUITES:
+            raise ValueError(f"--suite {args.suite!r} is not valid; choose one of {SUITES}")
+        args.suite = args.suite or "uavflow"
+        args.env = next(env_id for env_id, kwargs in AERIAL_VLN_IDS.items() if kwargs["suite"] == args.suite)
+        return
+    if args.env not in gym.registry:
+        raise ValueError(f"--env {args.env!r} is not a registered env id; valid: {', '.join(PACKAGE_IDS)} or an id "
+                         "registered with gymnasium before the run")
+    args.suite = ev.SUITE_ALIASES.get(args.env)
 
 
 def parse_styles(values: Sequence[str]) -> list[str]:
@@ -162,10 +222,18 @@ def model_env_config(model) -> dict[str, Any]:
 
 
 def _env_config(args: argparse.Namespace, model) -> dict[str, Any]:
+    """The env's constructor kwargs: the ``ENV_FLAGS`` given and, for a model on one of the package's envs,
+    the fields its spaces fix (a user's env is built with its registered kwargs: none here)."""
     given = {name: getattr(args, name) for name in ENV_FLAGS if getattr(args, name) is not None}
-    if model is None:
+    if model is None or args.env not in PACKAGE_IDS:
         return given
-    derived = model_env_config(model)
+    if args.suite is not None:
+        derived = model_env_config(model)
+    else:
+        from sb3_worldvln.features import spaces_fields
+
+        fields = spaces_fields(model.observation_space, model.action_space)
+        derived = {key: fields[key] for key in SPACE_FIELDS}
     for key, value in given.items():
         if key in derived and derived[key] != value:
             flag = "--" + key.replace("_", "-")
@@ -181,14 +249,63 @@ def _set_deterministic_mode(model, mode: str) -> None:
     setter(mode)
 
 
-def _policy(args: argparse.Namespace, model, seed: int) -> ev.Policy:
+def _policy(args: argparse.Namespace, model, seed: int, action_space=None) -> ev.Policy:
+    """The model (or baseline) to run under ``seed``; ``action_space`` shapes the hover and random
+    baselines where the env may report no ``expert_action``."""
     from stable_baselines3.common.utils import set_random_seed
 
     set_random_seed(seed)
     if model is None:
-        baseline = ev.BASELINES[args.model]
-        return baseline(seed) if baseline is ev.RandomPolicy else baseline()
+        if args.model == "random":
+            return ev.RandomPolicy(seed, action_space)
+        return ev.HoverPolicy(action_space) if args.model == "hover" else ev.OraclePolicy()
     return ev.SB3Policy(model, deterministic=not args.stochastic)
+
+
+# ------------------------------------------------------------------------------------- other envs
+
+
+def _env_rows(args: argparse.Namespace, model, name: str, env_config: dict[str, Any]) -> dict[str, dict]:
+    """Each style's :func:`combine` row for a non-drone ``--env`` (through :func:`~sb3_worldvln.episodes.run_episodes`).
+
+    :raises ValueError: if the model's spaces are not the env's, or the env refuses a value.
+    """
+    from sb3_worldvln.env_util import make_vec_env
+
+    n_envs = min(args.n_envs, args.episodes)
+    rows = {}
+    for style in args.instructions:
+        results = []
+        for seed in args.seeds:
+            venv = make_vec_env(args.env, n_envs, seed=seed, vec_env_cls="dummy", env_kwargs=env_config)
+            try:
+                _check_spaces(model, venv)
+                exact = loop.supports_exact_reset(venv)
+                extra = {} if style == ENV_DEFAULT_STYLE else {"instructions": style}
+                episodes = ([{"episode_id": i, "split": args.split, **extra} for i in range(args.episodes)] if exact
+                            else [extra or None] * args.episodes)
+                policy = _policy(args, model, seed, venv.action_space)
+                records = loop.run_episodes(policy, venv, episodes, progress=not args.no_progress,
+                                            desc=f"eval {name} s{seed} {args.env}")
+            finally:
+                venv.close()
+            results.append({"env": args.env, "split": args.split, "instructions": style, "policy": f"{name} s{seed}",
+                            "episodes": len(records), **loop.summarize(records, _group_key(records))})
+        rows[style] = combine(results, name, args.seeds)
+    return rows
+
+
+def _check_spaces(model, venv) -> None:
+    if model is None:
+        return
+    if model.observation_space != venv.observation_space or model.action_space != venv.action_space:
+        raise ValueError(f"the model's spaces ({model.observation_space}, {model.action_space}) are not the env's "
+                         f"({venv.observation_space}, {venv.action_space})")
+
+
+def _group_key(records: Sequence[dict]) -> str | None:
+    """The per-class key every record has (``class_id``, ``difficulty`` or ``category``), or None."""
+    return next((key for key in ("class_id", "difficulty", "category") if all(key in r for r in records)), None)
 
 
 # ------------------------------------------------------------------------------------ aggregation
@@ -198,19 +315,26 @@ def combine(summaries: Sequence[dict], name: str, seeds: Sequence[int]) -> dict[
     """Mean over seeds of :meth:`EvalResult.summary` dicts (same suite, split and episodes), with the
     standard deviation over seeds (``std``, population, 0 for one seed) and the per-seed summaries."""
     first = summaries[0]
-    report: dict[str, Any] = {key: first[key] for key in ("suite", "split", "instructions", "episodes")}
+    report: dict[str, Any] = {key: first[key] for key in ("suite", "env", "split", "instructions", "episodes")
+                              if key in first}
     report["policy"] = name
     report["seeds"] = list(seeds)
-    for key in METRICS:
+    metrics = _float_keys(first)
+    for key in metrics:
         report[key] = float(np.mean([s[key] for s in summaries]))
-    report["std"] = {key: float(np.std([s[key] for s in summaries])) for key in METRICS}
+    report["std"] = {key: float(np.std([s[key] for s in summaries])) for key in metrics}
     report["classes"] = {
         group: {"n": stats["n"], **{key: float(np.mean([s["classes"][group][key] for s in summaries]))
-                                    for key in CLASS_METRICS}}
-        for group, stats in first["classes"].items()
+                                    for key in _float_keys(stats)}}
+        for group, stats in first.get("classes", {}).items()
     }
     report["per_seed"] = [dict(s, seed=seed) for s, seed in zip(summaries, seeds)]
     return report
+
+
+def _float_keys(summary: dict[str, Any]) -> list[str]:
+    """The metric keys of a summary: its float values (counts are ints), in order."""
+    return [key for key, value in summary.items() if isinstance(value, float)]
 
 
 def format_report(report: dict[str, Any]) -> str:
@@ -236,4 +360,29 @@ def format_report(report: dict[str, Any]) -> str:
         lines.append(f"{style}: mean +- std over {len(row['seeds'])} seed(s): SR {row['sr']:.1f} +- {std['sr']:.1f} "
                      f"%, SR@1m {row['sr_1m']:.1f} +- {std['sr_1m']:.1f} %, NE {row['ne']:.2f} +- {std['ne']:.2f} m, "
                      f"nDTW {row['ndtw']:.3f} +- {std['ndtw']:.3f}")
+    return "\n".join(lines)
+
+
+def format_env_report(report: dict[str, Any]) -> str:
+    """The tables of a non-drone ``--env`` run: SR per class and the overall SR, return, length and
+    final distance, one row per seed (with several) and per style."""
+    styles = report["rows"]
+    rows = [r for style in styles.values()
+            for r in ([*style["per_seed"], style] if len(style["per_seed"]) > 1 else [style])]
+    groups = list(next(iter(styles.values()))["classes"])
+    lines = [f"## {report['policy']} on {report['env']}/{report['split']}, {', '.join(styles)} instructions, "
+             f"{report['episodes']} episodes, seeds {report['seeds']}", ""]
+    if groups and "sr" in report:
+        lines += ["SR % per class:", "", "| Policy | Instr. | " + " | ".join(groups) + " | Avg |",
+                  "|" + "---|" * (len(groups) + 3)]
+        for r in rows:
+            cells = [f"{r['classes'][g]['sr']:.1f}" if g in r["classes"] else "-" for g in groups]
+            lines.append(f"| {r['policy']} | {r['instructions']} | " + " | ".join(cells) + f" | {r['sr']:.1f} |")
+        lines.append("")
+    metrics = [key for key in ENV_COLUMNS if key in report]
+    lines += ["| Policy | Instr. | Episodes | " + " | ".join(ENV_COLUMNS[key] for key in metrics) + " |",
+              "|" + "---|" * (len(metrics) + 3)]
+    for r in rows:
+        lines.append(f"| {r['policy']} | {r['instructions']} | {r['episodes']} | "
+                     + " | ".join(f"{r[key]:.2f}" for key in metrics) + " |")
     return "\n".join(lines)
