@@ -61,3 +61,22 @@ def test_random_policy_is_reproducible_given_its_seed():
 def test_bad_arguments_are_named(kwargs, match):
     with pytest.raises(ValueError, match=match):
         ev.evaluate(ev.HoverPolicy(), progress=False, **kwargs)
+
+
+def test_batched_refills_score_each_episode_as_one_env_alone_does():
+    """Episodes that finish at different segments are refilled one sub-env at a time: each record is
+    that of the same episode flown alone in an ``AerialVLNEnv``."""
+    from sb3_worldvln.envs.aerial_vln import AerialVLNEnv
+
+    ids = ev.balanced_order("uavflow", "val")[:5]
+    batched = ev.evaluate(ev.OraclePolicy(), "uavflow", "val", episodes=ids, n_envs=2, progress=False, **SMALL)
+    assert len({r["length"] for r in batched.episodes}) > 1, "the episodes must end at different segments"
+    env = AerialVLNEnv("uavflow", split="val", **SMALL)
+    for record in batched.episodes:
+        _, info = env.reset(options={"episode_id": record["episode_id"]})
+        length, done = 0, False
+        while not done:
+            _, _, terminated, truncated, info = env.step(info["expert_action"])
+            length, done = length + 1, terminated or truncated
+        assert (record["length"], record["instruction"]) == (length, info["instruction_text"])
+        assert record["final_pose"] == info["trajectory"][-1].tolist() and record["ndtw"] == info["metrics"]["ndtw"]
