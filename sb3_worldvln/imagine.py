@@ -17,10 +17,9 @@ import os
 
 import numpy as np
 
-from sb3_worldvln.envs.config import EnvConfig
-from sb3_worldvln.envs.core import SimulatorCore
 from sb3_worldvln.envs.instructions import STYLES
 from sb3_worldvln.envs.spaces import interface_fields
+from sb3_worldvln.episodes import run_episodes
 from sb3_worldvln.errors import UsageError
 from sb3_worldvln.evaluation import SUITE_ALIASES
 
@@ -39,28 +38,41 @@ def imagine_episode(model, suite: str, episode_id: int, split: str = "test", ins
 
 
 def _fly(model, suite: str, episode_id: int, split: str, instructions: str, **env_config) -> dict:
-    suite = SUITE_ALIASES[suite]
+    from sb3_worldvln.envs.vec_env import AerialVLNVecEnv
+
     fields = interface_fields(model.observation_space, model.action_space)
-    config = EnvConfig.from_kwargs(suite=suite, **{**fields, **env_config})
-    core = SimulatorCore(config, 1, split=split, instructions=instructions)
-    infos = core.reset_slots([0], [np.random.default_rng(0)], [{"episode_id": int(episode_id)}])
-    policy = model.policy
-    policy.set_training_mode(False)
-    tokenizer = policy.extractor.tokenizer
-    real, imagined = [], []
-    while True:
-        obs, _ = policy.obs_to_tensor(core.observations())
-        sample = policy.sample_segment(obs, deterministic=True)
-        frames = tokenizer.decode(sample.latent, first_frame=False)  # (1, K, 3, H, W) in [0, 1]
-        imagined.append((frames[0].permute(0, 2, 3, 1).clamp(0, 1).numpy() * 255).round().astype(np.uint8))
-        _, terminated, truncated, infos = core.step(core.check_actions(sample.actions.numpy()))
-        real.append(core.frames[0, -config.segment_len:].copy())
-        if terminated[0] or truncated[0]:
-            break
-    real_a, imagined_a = np.stack(real), np.stack(imagined)
+    venv = AerialVLNVecEnv(1, suite=SUITE_ALIASES[suite], instructions=instructions, **{**fields, **env_config})
+    imaginer = _Imaginer(model.policy)
+    k = venv.config.segment_len
+    # The real frames of a segment are the newest K of the observation after it: the next decision's, or
+    # for the last segment the terminal observation (the env has auto-reset by then).
+    (record,) = run_episodes(imaginer, venv, [{"episode_id": int(episode_id), "split": split}],
+                             extras=lambda info: {"last_frames": info["terminal_observation"]["frames"][-k:],
+                                                  "metrics": info["metrics"]})
+    real_a = np.stack([frames[0, -k:] for frames in imaginer.observed[1:]] + [record["last_frames"]])
+    imagined_a = np.stack(imaginer.imagined)
     mse = ((real_a / 255.0 - imagined_a / 255.0) ** 2).mean(axis=(1, 2, 3, 4))
-    return {"real": real_a, "imagined": imagined_a, "mse": mse, "instruction": infos[0]["instruction_text"],
-            "success": bool(infos[0]["success"]), "metrics": infos[0]["metrics"]}
+    return {"real": real_a, "imagined": imagined_a, "mse": mse, "instruction": record["instruction"],
+            "success": record["success"], "metrics": record["metrics"]}
+
+
+class _Imaginer:
+    """An ``act(obs, infos)`` policy: the WorldVLNPolicy's deterministic segment, keeping what it saw
+    (``observed``: each decision's frames, (1, T, H, W, 3) uint8) and what its world model predicted
+    (``imagined``: the decoded latent, (K, H, W, 3) uint8)."""
+
+    def __init__(self, policy) -> None:
+        policy.set_training_mode(False)
+        self.policy = policy
+        self.observed: list[np.ndarray] = []
+        self.imagined: list[np.ndarray] = []
+
+    def act(self, obs, infos):
+        self.observed.append(obs["frames"].copy())
+        sample = self.policy.sample_segment(self.policy.obs_to_tensor(obs)[0], deterministic=True)
+        frames = self.policy.extractor.tokenizer.decode(sample.latent, first_frame=False)  # (1, K, 3, H, W) in [0, 1]
+        self.imagined.append((frames[0].permute(0, 2, 3, 1).clamp(0, 1).numpy() * 255).round().astype(np.uint8))
+        return sample.actions.numpy()
 
 
 def strip_image(real: np.ndarray, imagined: np.ndarray, scale: int = 1, gap: int = 2) -> np.ndarray:

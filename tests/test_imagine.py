@@ -39,3 +39,30 @@ def test_imagine_command_writes_png_and_gif(tmp_path, capsys):
     assert segments >= 1 and png.shape[1] == 8 * 32 + 7 * 2
     assert len(gif) == 8 * segments and gif[0].shape[:2] == (2 * 32 + 2, 32)
     assert "MSE per segment" in capsys.readouterr().out
+
+
+def test_real_frames_are_each_segments_newest_frames_up_to_the_last(one_thread):
+    """Over several segments, the probe's real block s is the newest K frames after segment s (the last
+    one from the terminal observation) of the episode flown alone with the same actions."""
+    import numpy as np
+    import torch
+
+    from sb3_worldvln.envs.aerial_vln import AerialVLNEnv
+    from sb3_worldvln.envs.spaces import interface_fields
+    from sb3_worldvln.imagine import imagine_episode
+
+    model = build_model({"suite": "uavflow", "height": 32, "width": 32}, "tiny")
+    model.policy.set_deterministic_mode("argmax")  # an untrained head's expected action is a stop
+    result = imagine_episode(model, "uavflow", 3, "val", max_segments=3)
+    fields = interface_fields(model.observation_space, model.action_space)
+    k = fields["segment_len"]
+    assert result["real"].shape == result["imagined"].shape == (3, k, 32, 32, 3)
+    env = AerialVLNEnv("uavflow", split="val", max_segments=3, **fields)
+    obs, _ = env.reset(options={"episode_id": 3})
+    for real in result["real"]:
+        with torch.no_grad():
+            tensor, _ = model.policy.obs_to_tensor({k: v[None] for k, v in obs.items()})
+            actions = model.policy.sample_segment(tensor, deterministic=True).actions.numpy()[0]
+        obs, *_, info = env.step(actions)
+        np.testing.assert_array_equal(real, obs["frames"][-k:])
+    assert result["metrics"] == info["metrics"] and not np.array_equal(result["real"][0], result["real"][-1])
