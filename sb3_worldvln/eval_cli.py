@@ -115,24 +115,15 @@ def run(args: argparse.Namespace) -> int:
         print(f"sb3-worldvln eval: error: {err}")
         return 2
     name = args.model if model is None else os.path.splitext(os.path.basename(args.model))[0]
-    if args.suite is None:
-        try:
-            rows = _env_rows(args, model, name, env_config)
-        except ValueError as err:  # the env refused a value: its message names it
-            print(f"sb3-worldvln eval: error: --env {args.env}: {err}")
-            return 2
-    else:
-        rows = {}
-        for style in args.instructions:
-            results = []
-            for seed in args.seeds:
-                policy = _policy(args, model, seed)
-                result = ev.evaluate(policy, args.suite, args.split, style, episodes=args.episodes,
-                                     n_envs=args.n_envs, progress=not args.no_progress, name=f"{name} s{seed}",
-                                     **env_config)
-                results.append(result.summary())
-            rows[style] = combine(results, name, args.seeds)
-    report = {**rows[next(iter(rows))], "rows": rows}
+    summary = _suite_summary if args.suite is not None else _env_summary
+    try:
+        rows = {style: combine([summary(args, model, f"{name} s{seed}", env_config, style, seed)
+                                for seed in args.seeds], name, args.seeds)
+                for style in args.instructions}
+    except ValueError as err:  # the env refused a value (a reset option, the model's spaces): its message names it
+        print(f"sb3-worldvln eval: error: --env {args.env}: {err}")
+        return 2
+    report = {**rows[args.instructions[0]], "rows": rows}
     mode = None if model is None else getattr(model.policy, "deterministic_mode", None)
     report.update(model=args.model, stochastic=bool(args.stochastic), env_config=env_config, deterministic_mode=mode)
     text = format_report(report) if args.suite is not None else format_env_report(report)
@@ -262,37 +253,40 @@ def _policy(args: argparse.Namespace, model, seed: int, action_space=None) -> ev
     return ev.SB3Policy(model, deterministic=not args.stochastic)
 
 
-# ------------------------------------------------------------------------------------- other envs
+# ------------------------------------------------------------------------------------- one run
 
 
-def _env_rows(args: argparse.Namespace, model, name: str, env_config: dict[str, Any]) -> dict[str, dict]:
-    """Each style's :func:`combine` row for a non-drone ``--env`` (through :func:`~sb3_worldvln.episodes.run_episodes`).
+def _suite_summary(args: argparse.Namespace, model, label: str, env_config: dict[str, Any], style: str,
+                   seed: int) -> dict[str, Any]:
+    """:meth:`EvalResult.summary` of one style and seed on a drone suite."""
+    result = ev.evaluate(_policy(args, model, seed), args.suite, args.split, style, episodes=args.episodes,
+                         n_envs=args.n_envs, progress=not args.no_progress, name=label, **env_config)
+    return result.summary()
+
+
+def _env_summary(args: argparse.Namespace, model, label: str, env_config: dict[str, Any], style: str,
+                 seed: int) -> dict[str, Any]:
+    """The summary of one style and seed on another ``--env`` (:func:`~sb3_worldvln.episodes.summarize`).
 
     :raises ValueError: if the model's spaces are not the env's, or the env refuses a value.
     """
     from sb3_worldvln.env_util import make_vec_env
 
-    n_envs = min(args.n_envs, args.episodes)
-    rows = {}
-    for style in args.instructions:
-        results = []
-        for seed in args.seeds:
-            venv = make_vec_env(args.env, n_envs, seed=seed, vec_env_cls="dummy", env_kwargs=env_config)
-            try:
-                _check_spaces(model, venv)
-                exact = loop.supports_exact_reset(venv)
-                extra = {} if style == ENV_DEFAULT_STYLE else {"instructions": style}
-                episodes = ([{"episode_id": i, "split": args.split, **extra} for i in range(args.episodes)] if exact
-                            else [extra or None] * args.episodes)
-                policy = _policy(args, model, seed, venv.action_space)
-                records = loop.run_episodes(policy, venv, episodes, progress=not args.no_progress,
-                                            desc=f"eval {name} s{seed} {args.env}")
-            finally:
-                venv.close()
-            results.append({"env": args.env, "split": args.split, "instructions": style, "policy": f"{name} s{seed}",
-                            "episodes": len(records), **loop.summarize(records, _group_key(records))})
-        rows[style] = combine(results, name, args.seeds)
-    return rows
+    venv = make_vec_env(args.env, min(args.n_envs, args.episodes), seed=seed, vec_env_cls="dummy",
+                        env_kwargs=env_config)
+    try:
+        _check_spaces(model, venv)
+        extra = {} if style == ENV_DEFAULT_STYLE else {"instructions": style}
+        if loop.supports_exact_reset(venv):
+            episodes = [{"episode_id": i, "split": args.split, **extra} for i in range(args.episodes)]
+        else:
+            episodes = [extra or None] * args.episodes
+        records = loop.run_episodes(_policy(args, model, seed, venv.action_space), venv, episodes,
+                                    progress=not args.no_progress, desc=f"eval {label} {args.env}")
+    finally:
+        venv.close()
+    return {"env": args.env, "split": args.split, "instructions": style, "policy": label, "episodes": len(records),
+            **loop.summarize(records, _group_key(records))}
 
 
 def _check_spaces(model, venv) -> None:
