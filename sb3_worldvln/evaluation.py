@@ -97,12 +97,13 @@ def evaluate(policy: Policy, suite: str, split: str = "test", instructions: str 
     from sb3_worldvln.envs.vec_env import AerialVLNVecEnv  # here: SB3's VecEnv imports torch
 
     # The env's own split stays "train", so that its auto-resets (of sub-envs with no episode left) draw
-    # train episodes; every evaluated episode names its split and id.
+    # train episodes, from a fixed seed so that even those ignored episodes repeat; every evaluated
+    # episode names its split and id.
     venv = AerialVLNVecEnv(n_envs, suite=suite, split="train", instructions=instructions, **env_config)
     venv.seed(0)
     result = EvalResult(suite, split, instructions, name or getattr(policy, "name", type(policy).__name__))
     records = run_episodes(policy, venv, [{"episode_id": i, "split": split, "instructions": instructions} for i in ids],
-                           extras=lambda info: _record(info, result.group_key), progress=progress,
+                           extras=_drone_extras, progress=progress,
                            desc=f"eval {result.policy} {suite}/{split}")
     result.episodes = sorted(records, key=lambda r: r["episode_id"])
     return result
@@ -137,12 +138,12 @@ def balanced_order(suite: str, split: str) -> list[int]:
     return order
 
 
-def _record(info: dict, group_key: str) -> dict:
-    """One episode's record: ids, instruction, metrics, and the final and reference end poses
-    ``(x, y, z, yaw)`` in the start frame (metres, radians)."""
-    return {"episode_id": info["episode_id"], group_key: info[group_key],
-            "instruction": info["instruction_text"], **info["metrics"],
-            "final_pose": info["trajectory"][-1].tolist(), "reference_end_pose": info["reference"][-1].tolist()}
+def _drone_extras(info: dict) -> dict:
+    """What a drone episode's record adds to :func:`~sb3_worldvln.episodes.run_episodes`' (ids, class,
+    instruction, return, length): its metrics, and the final and reference end poses ``(x, y, z, yaw)``
+    in the start frame (metres, radians)."""
+    return {**info["metrics"], "final_pose": info["trajectory"][-1].tolist(),
+            "reference_end_pose": info["reference"][-1].tolist()}
 
 
 # ------------------------------------------------------------------------------------------ tables
