@@ -93,7 +93,7 @@ class SB3Policy:
 BASELINES = {"oracle": OraclePolicy, "hover": HoverPolicy, "random": RandomPolicy}
 
 
-def run_episodes(policy: Policy, venv, episodes: int | Sequence[dict | None], *,
+def run_episodes(policy, venv, episodes: int | Sequence[dict | None], *, deterministic: bool = True,
                  extras: Callable[[dict], dict] | None = None, max_steps: int = DEFAULT_MAX_STEPS,
                  progress: bool = False, desc: str = "eval") -> list[dict[str, Any]]:
     """Run ``policy`` on ``venv`` until each of ``episodes`` has ended; one record per episode, in order.
@@ -101,8 +101,8 @@ def run_episodes(policy: Policy, venv, episodes: int | Sequence[dict | None], *,
     A sub-env whose episode ends starts the next pending one; once none is pending it keeps stepping
     (the VecEnv's own auto-reset episode), ignored, until the others end.
 
-    :param policy: an ``act(obs, infos)`` policy (wrap an SB3 model in :class:`SB3Policy`, which
-        honours ``deterministic``).
+    :param policy: an ``act(obs, infos)`` :class:`Policy`, or an SB3 model or policy (anything with
+        ``predict``), run as :class:`SB3Policy` with ``deterministic``.
     :param venv: an SB3 VecEnv (``reset`` / ``step`` with auto-reset, per-episode ``infos``).
     :param episodes: how many episodes (each the one the env resets to: seed it with ``venv.seed``
         first for reproducible ones), or one reset-options dict per episode (e.g. ``{"episode_id": 3,
@@ -110,9 +110,11 @@ def run_episodes(policy: Policy, venv, episodes: int | Sequence[dict | None], *,
         ``num_envs`` start through ``venv.set_options`` and ``venv.reset()``; the later ones through
         the sub-env's own ``reset(options=...)`` (``venv.env_method``), as SB3's auto-reset takes no
         options, so ``venv`` must then be the VecEnv itself, not a ``VecEnvWrapper``.
+    :param deterministic: for a model given as ``policy``: its mode (True) or sampled actions.
     :param extras: ``final_info -> dict`` of more record keys (they override the generic ones).
     :param max_steps: guard on one episode's length in ``venv.step`` calls: an episode still running
-        after that many ends with ``end_reason = "max_steps"``.
+        after that many ends with ``end_reason = "max_steps"`` (its sub-env restarted through its own
+        ``reset``, as for exact episodes).
     :return: per episode: ``return`` (sum of rewards), ``length`` (steps), ``success`` (bool, from
         ``is_success`` / ``success``, None where the env reports neither), ``end_reason``
         (``info["end_reason"]``, else ``"truncated"`` / ``"terminated"``), ``instructions`` (the reset
@@ -121,6 +123,8 @@ def run_episodes(policy: Policy, venv, episodes: int | Sequence[dict | None], *,
     :raises ValueError: for a bad count, options or ``max_steps``, or a wrapped VecEnv with options.
     """
     options = _episode_options(episodes)
+    if not callable(getattr(policy, "act", None)):
+        policy = SB3Policy(policy, deterministic)
     if max_steps < 1:
         raise ValueError(f"max_steps={max_steps} must be >= 1")
     n = venv.num_envs

@@ -91,6 +91,9 @@ def test_deterministic_flag_reaches_the_model():
         model = Model()
         run_episodes(SB3Policy(model, deterministic=deterministic), _venv(2), [{"episode_id": 1}] * 3)
         assert model.flags and set(model.flags) == {deterministic}
+        direct = Model()  # a model passed as it is
+        run_episodes(direct, _venv(2), [{"episode_id": 1}] * 3, deterministic=deterministic)
+        assert direct.flags == model.flags
 
 
 def test_bad_episodes_and_a_wrapper_that_would_miss_refills_are_named():
