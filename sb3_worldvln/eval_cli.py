@@ -19,7 +19,8 @@ understanding does not carry over to new wording.
 
 Envs: ``--suite`` (or ``--env`` with a suite's id) runs the drone protocol below. ``--env`` also takes
 any other env id registered with gymnasium (the highway tasks ``worldvln/HighwayInstruct-v0`` and
-``worldvln/ParkingInstruct-v0``, or a user's env, see docs/custom_env.md): its episodes are ids
+``worldvln/ParkingInstruct-v0``, or a user's env as ``MODULE:ID``, gymnasium's form: importing
+``MODULE`` registers ``ID``, see docs/custom_env.md): its episodes are ids
 ``0 .. --episodes - 1`` of ``--split`` where the env has ``supports_exact_reset`` (else the episodes the
 seeded env resets to), and each row reports SR (``info["is_success"]``), the mean return, length and
 final ``distance_to_goal`` overall and per ``class_id``. Its instruction styles are reset options (the
@@ -35,6 +36,7 @@ first style's row, so a reader of the one-style reports from before (``report["s
 from __future__ import annotations
 
 import argparse
+import importlib
 import json
 import os
 from collections.abc import Sequence
@@ -74,8 +76,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              f"{', '.join(ev.BASELINES)}")
     parser.add_argument("--suite", default=None, help=f"task suite: {' or '.join(SUITES)} (default: uavflow)")
     parser.add_argument("--env", default=None, metavar="ID",
-                        help=f"env id instead of --suite: {', '.join(PACKAGE_IDS)}, or any id registered with "
-                             "gymnasium (a user's env)")
+                        help=f"env id instead of --suite: {', '.join(PACKAGE_IDS)}, or a user's env as "
+                             "MODULE:ID, MODULE the module that registers ID with gymnasium")
     parser.add_argument("--split", default="test", help=f"episode split: {' or '.join(SPLITS)} (default: test)")
     parser.add_argument("--instructions", nargs="+", default=None, metavar="STYLE",
                         help="instruction styles, comma- or space-separated, each a row: fixed, open (the train "
@@ -175,9 +177,16 @@ def _resolve_env(args: argparse.Namespace) -> None:
         args.suite = args.suite or "uavflow"
         args.env = next(env_id for env_id, kwargs in AERIAL_VLN_IDS.items() if kwargs["suite"] == args.suite)
         return
+    module, _, env_id = args.env.rpartition(":")
+    if module:  # gymnasium's "module:id": the module registers the id when imported
+        try:
+            importlib.import_module(module)
+        except ImportError as err:
+            raise ValueError(f"--env {args.env!r}: cannot import {module!r} ({err})") from None
+        args.env = env_id
     if args.env not in gym.registry:
-        raise ValueError(f"--env {args.env!r} is not a registered env id; valid: {', '.join(PACKAGE_IDS)} or an id "
-                         "registered with gymnasium before the run")
+        raise ValueError(f"--env {args.env!r} is not a registered env id; valid: {', '.join(PACKAGE_IDS)}, or "
+                         "MODULE:ID where importing MODULE registers ID")
     args.suite = ev.SUITE_ALIASES.get(args.env)
 
 

@@ -75,6 +75,23 @@ def test_a_users_registered_env(tmp_path, user_env):
     assert rc == 0 and [s["seed"] for s in report["per_seed"]] == [0, 1] and report["env_config"] == {}
 
 
+def test_module_colon_id_imports_the_module_that_registers_the_id(tmp_path, monkeypatch, capsys):
+    (tmp_path / "my_envs.py").write_text(
+        "import gymnasium as gym, importlib.util\n"
+        f"spec = importlib.util.spec_from_file_location('colour_goal', {str(EXAMPLE)!r})\n"
+        "module = importlib.util.module_from_spec(spec)\nspec.loader.exec_module(module)\n"
+        "gym.register('tests/FromModule-v0', entry_point=module.ColourGoalEnv, kwargs={'max_segments': 3})\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    try:
+        rc, report = _eval(tmp_path, "--model", "hover", "--env", "my_envs:tests/FromModule-v0", "--episodes", "2")
+    finally:
+        gym.registry.pop("tests/FromModule-v0", None)
+    assert rc == 0 and report["env"] == "tests/FromModule-v0" and report["length"] == 3.0
+    capsys.readouterr()
+    assert main(["eval", "--model", "hover", "--env", "no_such_module_here:x/Y-v0"]) == 2
+    assert "cannot import 'no_such_module_here'" in capsys.readouterr().out
+
+
 def test_env_errors_are_one_line_and_exit_2(tmp_path, capsys, user_env):
     assert main(["eval", "--model", "hover", "--env", "worldvln/Mars-v0"]) == 2
     out = capsys.readouterr().out.strip().splitlines()
