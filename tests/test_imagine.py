@@ -47,9 +47,9 @@ def test_real_frames_are_each_segments_newest_frames_up_to_the_last(one_thread):
     import numpy as np
     import torch
 
+    from sb3_worldvln.commands.imagine import imagine_episode
     from sb3_worldvln.envs.aerial_vln import AerialVLNEnv
     from sb3_worldvln.envs.spaces import interface_fields
-    from sb3_worldvln.imagine import imagine_episode
 
     model = build_model({"suite": "uavflow", "height": 32, "width": 32}, "tiny")
     model.policy.set_deterministic_mode("argmax")  # an untrained head's expected action is a stop
