@@ -15,13 +15,14 @@ import numpy as np
 import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.callbacks import BaseCallback
-from stable_baselines3.common.on_policy_algorithm import OnPolicyAlgorithm
 from stable_baselines3.common.policies import ActorCriticPolicy, BasePolicy, MultiInputActorCriticPolicy
 from stable_baselines3.common.save_util import load_from_zip_file, open_path
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 from stable_baselines3.common.utils import FloatSchedule, check_for_correct_spaces, obs_as_tensor
 from stable_baselines3.common.vec_env import VecEnv, VecNormalize, unwrap_vec_wrapper
 
+from sb3_worldvln.data_parallel import DataParallelAlgorithm
+from sb3_worldvln.distributed import all_reduce_gradients, all_reduce_values
 from sb3_worldvln.envs.instructions import check_training_source
 from sb3_worldvln.grpo.advantages import ADVANTAGE_MODES
 from sb3_worldvln.grpo.buffer import GroupRolloutBuffer, GroupRolloutSamples, TensorObs
@@ -41,7 +42,7 @@ DISTANCE_KEYS = ("distance_to_goal", "goal_distance")
 LATENT_KEY = "latent_tokens"
 
 
-class GRPO(OnPolicyAlgorithm):
+class GRPO(DataParallelAlgorithm):
     """
     Action-aware Group Relative Policy Optimisation (GRPO), stage 2 of WorldVLN.
 
@@ -66,7 +67,15 @@ class GRPO(OnPolicyAlgorithm):
     without one (PPO, stage 1) copies the loaded policy into it, ``save``/``load`` keep it, and
     ``GRPO.load`` of such a checkpoint starts a new GRPO run from it (see :meth:`load`).
     ``num_timesteps`` counts every step of every sub-env, masked steps included (they cost
-    simulation; ``rollout/masked_fraction`` says how many).
+    simulation; ``rollout/masked_fraction`` says how many), of every rank under torchrun.
+
+    Under torchrun (:mod:`sb3_worldvln.data_parallel`, launched by
+    :mod:`sb3_worldvln.grpo.distributed_train`) each rank runs its own envs and groups (its episode ids
+    drawn with ``seed + rank``), and the gradients of every minibatch are averaged over ranks weighted
+    by their segment counts before clipping and the step. Advantages need no cross-rank statistic: a
+    group lives inside one rank's envs, and its advantages are relative to its own members. Ranks
+    whose rollouts hold fewer valid segments make zero-weight steps so that every rank makes the same
+    number; ``total_timesteps`` is the whole run's budget.
 
     Latent mode (the :class:`~sb3_worldvln.policy.WorldVLNPolicy` segment API): a policy with
     ``sample_segment(obs)`` and ``evaluate_segment(obs, actions, latent_tokens)`` is sampled and
@@ -276,7 +285,7 @@ class GRPO(OnPolicyAlgorithm):
         self._freeze_blocks()
         self.ref_policy = _reference_of(self.policy)
         self.clip_range = FloatSchedule(self.clip_range)
-        self._rng = np.random.default_rng(self.seed)
+        self._rng = np.random.default_rng(self.rank_seed(self.seed))
         self._latent_mode = callable(getattr(self.policy, "sample_segment", None)) and callable(
             getattr(self.policy, "evaluate_segment", None)
         )
@@ -399,8 +408,14 @@ class GRPO(OnPolicyAlgorithm):
         """Fill the buffer with ``n_rounds`` rounds of group rollouts of at most ``n_rollout_steps``
         segments each, then compute the rewards and advantages.
 
-        :return: False if a callback stopped training.
+        :return: False if a callback stopped training (on any rank under torchrun).
         """
+        started_at = self.num_timesteps
+        return self._agree_on_rollout(started_at, self._collect_rounds(env, callback, rollout_buffer, n_rollout_steps))
+
+    def _collect_rounds(
+        self, env: VecEnv, callback: BaseCallback, rollout_buffer: GroupRolloutBuffer, n_rollout_steps: int
+    ) -> bool:
         self.policy.set_training_mode(False)
         rollout_buffer.reset()
         outcomes: dict[str, list[float]] = defaultdict(list)
@@ -553,18 +568,30 @@ class GRPO(OnPolicyAlgorithm):
         self._update_learning_rate(self.policy.optimizer)
         clip_range = self.clip_range(self._current_progress_remaining)  # type: ignore[operator]
         stats: dict[str, list[float]] = defaultdict(list)
+        n_valid = int(self.rollout_buffer.valid.sum())
+        # Every rank makes as many optimizer steps as the one with the most segments (one collective
+        # each); a rank out of minibatches steps with a zero-weight gradient.
+        n_batches = int(all_reduce_values([-(-n_valid // self.batch_size)], self.dist, op="max")[0])
         for _ in range(self.n_epochs):
-            for batch in self.rollout_buffer.get(self.batch_size, self._rng):
-                loss, batch_stats = self.batch_loss(batch, clip_range)
+            batches = self.rollout_buffer.get(self.batch_size, self._rng)
+            for _ in range(n_batches):
+                batch = next(batches, None)
                 self.policy.optimizer.zero_grad()
-                loss.backward()
+                if batch is not None:
+                    loss, batch_stats = self.batch_loss(batch, clip_range)
+                    loss.backward()
+                weight = 0 if batch is None else len(batch.advantages)
+                all_reduce_gradients(self.policy.parameters(), self.dist, weight=weight)
                 grad_norm = th.nn.utils.clip_grad_norm_(self.policy.parameters(), self.max_grad_norm)
                 self.policy.optimizer.step()
+                if batch is None:
+                    continue
                 batch_stats["loss"] = loss.item()
                 batch_stats["grad_norm"] = grad_norm.item()
                 for key, value in batch_stats.items():
                     stats[key].append(value)
         self._n_updates += self.n_epochs
+        self._sync_buffers()
 
         advantages = self.rollout_buffer.advantages[self.rollout_buffer.valid]
         for key, values in stats.items():

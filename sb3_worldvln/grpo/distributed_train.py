@@ -1,0 +1,199 @@
+"""GRPO or PPO with the WorldVLN policy on N processes: the entry point to launch with torchrun.
+
+::
+
+    torchrun --nproc_per_node 2 -m sb3_worldvln.grpo.distributed_train --config run.yml
+    torchrun --nproc_per_node 2 -m sb3_worldvln.grpo.distributed_train --env-id worldvln/UAVFlow-v0 \\
+        --preset small --n-envs 16 --group-size 4 --timesteps 200000 --save-path runs/grpo_ddp
+
+(multi-node: ``torchrun --nnodes 2 --node_rank R --rdzv_backend c10d --rdzv_endpoint HOST:PORT ...``, see
+``docs/scaling.md``). Without torchrun it is one plain process, the same run as building the algorithm
+by hand with the same seed. The yaml holds :class:`DistributedTrainConfig`'s fields; flags override it.
+
+Each rank builds its own ``n_envs`` sub-envs (``make_vec_env``, the batched simulator for the project's
+ids), seeded ``seed + rank``; the algorithm (:class:`~sb3_worldvln.grpo.GRPO` or
+:class:`~sb3_worldvln.data_parallel.DataParallelPPO`) keeps the weights identical across ranks.
+``timesteps`` is the whole run's budget, all ranks together. Rank 0 alone writes ``save_path``:
+``config.yml`` (with the world size), ``model.zip`` at the end, ``checkpoints/`` and ``tensorboard/``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import pathlib
+import sys
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import yaml
+from stable_baselines3.common.callbacks import BaseCallback, CheckpointCallback
+from stable_baselines3.common.on_policy_algorithm import OnPolicyAlgorithm
+from stable_baselines3.common.type_aliases import MaybeCallback
+
+from sb3_worldvln.distributed import DistContext, init_distributed, main_process_only, shutdown
+
+ALGOS = ("grpo", "ppo")
+
+
+@dataclass
+class DistributedTrainConfig:
+    """One data-parallel run.
+
+    :param algo: ``"grpo"`` or ``"ppo"``.
+    :param env_id: a registered env id (``worldvln/UAVFlow-v0``, ``worldvln/IndoorUAV-v0`` ...).
+    :param env_kwargs: extra env constructor arguments (``height``, ``width``, ``max_segments`` ...).
+    :param preset: WorldVLN model preset (``tiny``, ``small``, ``base``).
+    :param n_envs: sub-envs per rank (GRPO: a multiple of ``group_size``).
+    :param group_size: GRPO's G (ignored by PPO).
+    :param n_steps: GRPO's segment slots per round / PPO's segments per sub-env per rollout.
+    :param batch_size: minibatch size per rank, in segments.
+    :param n_epochs: passes over each rollout.
+    :param learning_rate: Adam's learning rate.
+    :param timesteps: env steps of the whole run, every rank's together.
+    :param seed: base seed; rank r uses ``seed + r``.
+    :param save_path: rank 0's output folder.
+    :param checkpoint_every: timesteps (all ranks) between checkpoints; 0: none.
+    :param init: an SB3 zip (stage 1, PPO or GRPO) to start the policy from; None: random.
+    :param algo_kwargs: further constructor arguments of the algorithm (``kl_coef``, ``advantage_mode`` ...).
+    :param device: ``"auto"``, ``"cpu"`` or ``"cuda"`` (rank r drives GPU ``LOCAL_RANK``).
+    :param tensorboard: write tensorboard logs under ``save_path/tensorboard``.
+    :param check_sync: check after every update that the ranks' weights are bit-identical (debug).
+    """
+
+    algo: str = "grpo"
+    env_id: str = "worldvln/UAVFlow-v0"
+    env_kwargs: dict[str, Any] = field(default_factory=dict)
+    preset: str = "small"
+    n_envs: int = 16
+    group_size: int = 4
+    n_steps: int = 20
+    batch_size: int = 64
+    n_epochs: int = 4
+    learning_rate: float = 3e-5
+    timesteps: int = 200_000
+    seed: int = 0
+    save_path: str = "runs/distributed"
+    checkpoint_every: int = 0
+    init: str | None = None
+    algo_kwargs: dict[str, Any] = field(default_factory=dict)
+    device: str = "auto"
+    tensorboard: bool = True
+    check_sync: bool = False
+
+    def __post_init__(self) -> None:
+        if self.algo not in ALGOS:
+            raise ValueError(f"algo={self.algo!r} is not valid; choose one of {ALGOS}")
+        for name in ("n_envs", "n_steps", "batch_size", "n_epochs", "timesteps"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"{name}={getattr(self, name)!r} must be an integer >= 1")
+        if self.checkpoint_every < 0:
+            raise ValueError(f"checkpoint_every={self.checkpoint_every!r} must be >= 0 (0: no checkpoints)")
+        if self.algo == "grpo" and self.n_envs % self.group_size:
+            raise ValueError(f"n_envs={self.n_envs} must be a multiple of group_size={self.group_size} for GRPO")
+
+    @classmethod
+    def from_yaml(cls, path: str | pathlib.Path, **overrides: Any) -> DistributedTrainConfig:
+        """The config of a yaml file of field names, with ``overrides`` (None values ignored) on top."""
+        data = yaml.safe_load(pathlib.Path(path).read_text()) or {}
+        unknown = sorted(set(data) - {f.name for f in dataclasses.fields(cls)})
+        if unknown:
+            raise ValueError(f"{path}: unknown keys {unknown}; valid: {[f.name for f in dataclasses.fields(cls)]}")
+        return cls(**{**data, **{k: v for k, v in overrides.items() if v is not None}})
+
+
+def build_model(config: DistributedTrainConfig, ctx: DistContext) -> OnPolicyAlgorithm:
+    """This rank's envs and algorithm (the process group must be joined first: seeds follow the rank)."""
+    from sb3_worldvln.data_parallel import DataParallelPPO
+    from sb3_worldvln.env_util import make_vec_env
+    from sb3_worldvln.grpo.grpo import GRPO
+    from sb3_worldvln.policy import WorldVLNPolicy
+
+    env = make_vec_env(config.env_id, n_envs=config.n_envs, env_kwargs=config.env_kwargs)
+    tensorboard_log = str(pathlib.Path(config.save_path) / "tensorboard") if config.tensorboard else None
+    common = dict(
+        n_steps=config.n_steps, batch_size=config.batch_size, n_epochs=config.n_epochs,
+        learning_rate=config.learning_rate, seed=config.seed, device=ctx.device, tensorboard_log=tensorboard_log,
+        policy_kwargs={"preset": config.preset}, verbose=1 if ctx.is_main else 0,
+    )
+    common.update(config.algo_kwargs)
+    if config.algo == "grpo":
+        return GRPO(WorldVLNPolicy, env, group_size=config.group_size, **common)
+    return DataParallelPPO(WorldVLNPolicy, env, **common)
+
+
+def callbacks_of(config: DistributedTrainConfig, ctx: DistContext) -> list[BaseCallback]:
+    """The run's callbacks: start from ``init``, checkpoints (rank 0), the weight check."""
+    from sb3_worldvln.data_parallel import CheckIdentical
+    from sb3_worldvln.grpo.callbacks import InitFromCheckpoint
+
+    callbacks: list[BaseCallback] = []
+    if config.init:
+        callbacks.append(InitFromCheckpoint(config.init))  # every rank reads it; rank 0's is broadcast
+    if config.checkpoint_every and ctx.is_main:
+        every = max(1, config.checkpoint_every // (config.n_envs * ctx.world_size))  # in steps of one rank's envs
+        callbacks.append(CheckpointCallback(every, str(pathlib.Path(config.save_path) / "checkpoints"),
+                                            name_prefix=config.algo))
+    if config.check_sync:
+        callbacks.append(CheckIdentical())
+    return callbacks
+
+
+@main_process_only
+def _write_config(config: DistributedTrainConfig, ctx: DistContext) -> None:
+    out = pathlib.Path(config.save_path)
+    out.mkdir(parents=True, exist_ok=True)
+    record = {**dataclasses.asdict(config), "world_size": ctx.world_size}
+    (out / "config.yml").write_text(yaml.safe_dump(record, sort_keys=False))
+
+
+def train(config: DistributedTrainConfig, callback: MaybeCallback = None) -> OnPolicyAlgorithm:
+    """Join the process group (if launched by torchrun), train, and have rank 0 save ``model.zip``.
+
+    :param callback: further callbacks (every rank), after the config's.
+    """
+    ctx = init_distributed(config.device)
+    _write_config(config, ctx)
+    model = build_model(config, ctx)
+    extra = [] if callback is None else callback if isinstance(callback, list) else [callback]
+    model.learn(config.timesteps, callback=[*callbacks_of(config, ctx), *extra], tb_log_name=config.algo.upper())
+    model.save(pathlib.Path(config.save_path) / "model")  # rank 0 only
+    return model
+
+
+def parse_args(argv: Sequence[str] | None = None) -> DistributedTrainConfig:
+    """The config of a command line: ``--config`` yaml (optional), then the flags that were given."""
+    parser = argparse.ArgumentParser(prog="python -m sb3_worldvln.grpo.distributed_train",
+                                     description=__doc__.splitlines()[0])
+    parser.add_argument("--config", help="yaml of DistributedTrainConfig fields")
+    for f in dataclasses.fields(DistributedTrainConfig):
+        flag = "--" + f.name.replace("_", "-")
+        if f.type in ("bool",):
+            parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=None)
+        elif f.name in ("env_kwargs", "algo_kwargs"):
+            parser.add_argument(flag, type=yaml.safe_load, default=None, help="a yaml mapping, e.g. '{height: 64}'")
+        else:
+            kind = {"int": int, "float": float}.get(str(f.type), str)
+            parser.add_argument(flag, type=kind, default=None)
+    args = vars(parser.parse_args(argv))
+    path = args.pop("config")
+    overrides = {k: v for k, v in args.items() if v is not None}
+    return DistributedTrainConfig.from_yaml(path, **overrides) if path else DistributedTrainConfig(**overrides)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    try:
+        config = parse_args(argv)
+    except ValueError as err:
+        print(f"distributed_train: error: {err}", file=sys.stderr)
+        return 2
+    try:
+        train(config)
+    finally:
+        shutdown()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
