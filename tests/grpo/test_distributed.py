@@ -1,0 +1,201 @@
+"""GRPO and PPO(WorldVLNPolicy) data-parallel on 2 CPU processes (gloo, loopback): the ranks' weights
+identical after every optimizer step, rank 0 the only writer, global timesteps; world size 1 is the
+plain single-process run; the weighted gradient all-reduce and the entry's config."""
+
+import os
+import pathlib
+import socket
+
+import pytest
+import torch as th
+import torch.multiprocessing as mp
+from stable_baselines3.common.callbacks import BaseCallback
+
+pytest.importorskip("sb3_worldvln.envs.vec_env")
+pytest.importorskip("sb3_worldvln.policy")
+
+from sb3_worldvln.distributed import DistContext, all_reduce_gradients, module_digest  # noqa: E402
+from sb3_worldvln.grpo.distributed_train import DistributedTrainConfig, parse_args, train  # noqa: E402
+
+pytestmark = pytest.mark.usefixtures("one_thread")
+
+# The smallest shapes the tiny preset accepts (as in test_grpo_worldvln.py).
+ENV = dict(height=32, width=32, context_frames=4, segment_len=4, max_segments=2)
+TINY = dict(preset="tiny", n_steps=2, n_epochs=2, learning_rate=1e-3, seed=0, tensorboard=False, save_path="run",
+            env_kwargs=ENV)
+CONFIGS = {
+    # 1 group of 4 per rank; 2 rollouts of at most 2 segments per env.
+    "grpo": dict(algo="grpo", n_envs=4, group_size=4, batch_size=4, timesteps=24),
+    "ppo": dict(algo="ppo", n_envs=2, batch_size=2, timesteps=8),
+}
+TIMEOUT_S = 120
+
+
+class Recorder(BaseCallback):
+    """Per optimizer step the digest of the policy's parameters; per update (rollout start, training
+    end) the digests of every saved module's state and the logged training loss."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.steps: list[int] = []
+        self.states: list[list[int]] = []
+        self.losses: list[float] = []
+
+    def _on_training_start(self) -> None:
+        policy = self.model.policy
+        policy.optimizer.register_step_post_hook(lambda *_: self.steps.append(_parameter_digest(policy)))
+
+    def _record(self) -> None:
+        modules = [getattr(self.model, name) for name in ("policy", "ref_policy") if hasattr(self.model, name)]
+        self.states.append([module_digest(m) for m in modules])
+        if "train/loss" in self.model.logger.name_to_value:
+            self.losses.append(self.model.logger.name_to_value["train/loss"])
+
+    def _on_rollout_start(self) -> None:
+        self._record()
+
+    def _on_training_end(self) -> None:
+        self._record()
+
+    def _on_step(self) -> bool:
+        return True
+
+    def result(self) -> dict:
+        return {"steps": self.steps, "states": self.states, "losses": self.losses,
+                "num_timesteps": self.model.num_timesteps}
+
+
+def _parameter_digest(module: th.nn.Module) -> int:
+    holder = th.nn.Module()
+    for i, p in enumerate(module.parameters()):
+        holder.register_parameter(f"p{i}", p)
+    return module_digest(holder)
+
+
+def _config(algo: str, rank: int = 0, **changes) -> DistributedTrainConfig:
+    config = {**TINY, **CONFIGS[algo], **changes}
+    if algo == "grpo" and rank == 1:
+        # Episodes of one segment: fewer valid segments than rank 0, so rank 1 makes zero-weight steps.
+        config["env_kwargs"] = {**ENV, "max_segments": 1}
+    return DistributedTrainConfig(**config)
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _reduce_check(ctx: DistContext) -> dict:
+    """Rank r: a has grad r + 1 with weight r + 1, b a grad on rank 1 only, c none anywhere."""
+    a, b, c = (th.nn.Parameter(th.zeros(3)) for _ in range(3))
+    a.grad = th.full((3,), float(ctx.rank + 1))
+    if ctx.rank == 1:
+        b.grad = th.full((3,), 6.0)
+    all_reduce_gradients([a, b, c], ctx, weight=ctx.rank + 1)
+    return {"a": a.grad.tolist(), "b": b.grad.tolist(), "c": c.grad}
+
+
+def _worker(rank: int, world_size: int, port: int, root: str, algo: str, queue) -> None:
+    """One torchrun-like rank: torchrun's variables, its own working directory, a training run."""
+    os.environ.update(RANK=str(rank), WORLD_SIZE=str(world_size), LOCAL_RANK=str(rank),
+                      MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), OMP_NUM_THREADS="1")
+    th.set_num_threads(1)
+    from sb3_worldvln.distributed import init_distributed, shutdown
+
+    workdir = pathlib.Path(root) / f"rank{rank}"
+    workdir.mkdir()
+    os.chdir(workdir)
+    try:
+        reduced = _reduce_check(init_distributed("cpu", timeout_s=TIMEOUT_S))
+        recorder = Recorder()
+        # Every writer on: tensorboard, checkpoints after every rollout, the model at the end.
+        train(_config(algo, rank, tensorboard=True, checkpoint_every=1), recorder)
+        queue.put((rank, {**recorder.result(), "reduced": reduced}))
+    finally:
+        shutdown()
+
+
+def _run_ranks(algo: str, root: pathlib.Path, world_size: int = 2) -> dict[int, dict]:
+    context = mp.get_context("spawn")
+    queue = context.SimpleQueue()
+    mp.start_processes(_worker, args=(world_size, _free_port(), str(root), algo, queue), nprocs=world_size,
+                       start_method="spawn")
+    results = dict(queue.get() for _ in range(world_size))
+    return results
+
+
+def _files(folder: pathlib.Path) -> list[str]:
+    return sorted(str(p.relative_to(folder)) for p in folder.rglob("*") if p.is_file())
+
+
+@pytest.mark.parametrize("algo", ["grpo", "ppo"])
+def test_two_ranks_stay_identical_and_only_rank_0_writes(tmp_path, algo):
+    results = _run_ranks(algo, tmp_path)
+    first, second = results[0], results[1]
+    assert len(first["steps"]) >= 2, first["steps"]
+    assert first["steps"] == second["steps"], "the ranks' weights differ after an optimizer step"
+    assert len(set(first["steps"])) == len(first["steps"]), "an optimizer step left the weights unchanged"
+    # The whole saved state (GRPO: policy and reference, buffers included) after every update.
+    assert first["states"] == second["states"]
+    # Each rank trains on its own episodes: its losses are its own.
+    assert first["losses"] != second["losses"]
+    # Timesteps are the run's, all ranks together, the same on both.
+    assert first["num_timesteps"] == second["num_timesteps"] >= CONFIGS[algo]["timesteps"]
+
+    assert _files(tmp_path / "rank1") == []
+    written = _files(tmp_path / "rank0")
+    assert {"run/config.yml", "run/model.zip"} <= set(written), written
+    assert any(name.startswith(f"run/tensorboard/{algo.upper()}_1/events") for name in written), written
+    assert any(name.startswith("run/checkpoints/") for name in written), written
+
+    if algo == "grpo":
+        for rank in (0, 1):
+            reduced = results[rank]["reduced"]
+            assert reduced["a"] == pytest.approx([5 / 3] * 3)  # (1 * 1 + 2 * 2) / (1 + 2)
+            assert reduced["b"] == pytest.approx([4.0] * 3)  # (0 + 2 * 6) / 3: zeros where a rank has none
+            assert reduced["c"] is None
+
+
+@pytest.mark.parametrize("algo", ["grpo", "ppo"])
+def test_world_size_one_is_the_plain_run(tmp_path, monkeypatch, algo):
+    from stable_baselines3 import PPO
+
+    from sb3_worldvln.env_util import make_vec_env
+    from sb3_worldvln.grpo import GRPO
+    from sb3_worldvln.policy import WorldVLNPolicy
+
+    monkeypatch.chdir(tmp_path)
+    for name, value in dict(RANK="0", WORLD_SIZE="1", LOCAL_RANK="0").items():
+        monkeypatch.setenv(name, value)
+    config = _config(algo)
+    launched = Recorder()
+    train(config, launched)
+
+    kwargs = dict(n_steps=config.n_steps, batch_size=config.batch_size, n_epochs=config.n_epochs,
+                  learning_rate=config.learning_rate, seed=config.seed, device="cpu",
+                  policy_kwargs={"preset": config.preset})
+    env = make_vec_env(config.env_id, n_envs=config.n_envs, env_kwargs=ENV)
+    if algo == "grpo":
+        plain = GRPO("WorldVLNPolicy", env, group_size=config.group_size, **kwargs)
+    else:
+        plain = PPO(WorldVLNPolicy, env, **kwargs)
+    by_hand = Recorder()
+    plain.learn(config.timesteps, callback=by_hand)
+
+    assert launched.losses and launched.losses == by_hand.losses
+    assert launched.steps == by_hand.steps
+    assert launched.model.num_timesteps == plain.num_timesteps
+
+
+def test_config_from_yaml_and_flags(tmp_path):
+    path = tmp_path / "run.yml"
+    path.write_text("algo: ppo\npreset: tiny\nn_envs: 8\nenv_kwargs: {height: 32}\n")
+    config = parse_args(["--config", str(path), "--n-envs", "4", "--no-tensorboard", "--algo-kwargs", "{kl_coef: 0.1}"])
+    assert (config.algo, config.preset, config.n_envs, config.tensorboard) == ("ppo", "tiny", 4, False)
+    assert config.env_kwargs == {"height": 32} and config.algo_kwargs == {"kl_coef": 0.1}
+    path.write_text("n_env: 8\n")
+    with pytest.raises(ValueError, match="unknown keys \\['n_env'\\]"):
+        parse_args(["--config", str(path)])
+    with pytest.raises(ValueError, match="multiple of group_size=4"):
+        parse_args(["--n-envs", "6"])
