@@ -31,7 +31,7 @@ from __future__ import annotations
 from typing import Any
 
 from stable_baselines3 import PPO
-from stable_baselines3.common.callbacks import BaseCallback, CallbackList
+from stable_baselines3.common.callbacks import BaseCallback, ConvertCallback
 from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.on_policy_algorithm import OnPolicyAlgorithm
 from stable_baselines3.common.type_aliases import MaybeCallback
@@ -75,14 +75,13 @@ class DataParallelAlgorithm(OnPolicyAlgorithm):
                                     progress_bar and self.dist.is_main)
 
     def _init_callback(self, callback: MaybeCallback, progress_bar: bool = False) -> BaseCallback:
-        callback = super()._init_callback(callback, progress_bar)
-        if not self.dist.active:
-            return callback
-        # Last in the list: its on_training_start runs after the user's (a checkpoint loaded there is
-        # what gets broadcast).
-        callback = CallbackList([callback, _DataParallelSync()])
-        callback.init_callback(self)
-        return callback
+        if self.dist.active:
+            # Last of the user's: its on_training_start runs after theirs (a checkpoint loaded there is
+            # what gets broadcast).
+            callbacks = [] if callback is None else list(callback) if isinstance(callback, list) else [callback]
+            callback = [c if isinstance(c, BaseCallback) else ConvertCallback(c) for c in callbacks]
+            callback.append(_DataParallelSync())
+        return super()._init_callback(callback, progress_bar)
 
     def save(self, *args: Any, **kwargs: Any) -> None:
         """``BaseAlgorithm.save`` on rank 0; nothing on the other ranks (their weights are identical)."""
