@@ -131,7 +131,8 @@ class GRPO(DataParallelAlgorithm):
     :param tensorboard_log: tensorboard log directory (None: no tensorboard).
     :param policy_kwargs: extra arguments of the policy.
     :param verbose: 0 silent, 1 info, 2 debug.
-    :param seed: seed of torch, numpy, the episode draws and the minibatch shuffles.
+    :param seed: seed of torch, numpy, the episode draws and the minibatch shuffles (rank r of a torchrun
+        run uses ``seed + r``).
     :param device: torch device (``"auto"``: CUDA when available).
     :param _init_setup_model: build the networks now (``load`` passes False).
     """

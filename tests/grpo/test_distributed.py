@@ -1,6 +1,7 @@
 """GRPO and PPO(WorldVLNPolicy) data-parallel on 2 CPU processes (gloo, loopback): the ranks' weights
-identical after every optimizer step, rank 0 the only writer, global timesteps; world size 1 is the
-plain single-process run; the weighted gradient all-reduce and the entry's config."""
+identical after every optimizer step, rank 0 the only writer, global timesteps, GRPO's zip resumed at
+world size 1; world size 1 is the plain single-process run; the weighted gradient all-reduce and the
+entry's config."""
 
 import os
 import pathlib
@@ -150,11 +151,24 @@ def test_two_ranks_stay_identical_and_only_rank_0_writes(tmp_path, algo):
     assert any(name.startswith("run/checkpoints/") for name in written), written
 
     if algo == "grpo":
+        _resume_at_world_size_one(tmp_path / "rank0/run/model.zip", first)
         for rank in (0, 1):
             reduced = results[rank]["reduced"]
             assert reduced["a"] == pytest.approx([5 / 3] * 3)  # (1 * 1 + 2 * 2) / (1 + 2)
             assert reduced["b"] == pytest.approx([4.0] * 3)  # (0 + 2 * 6) / 3: zeros where a rank has none
             assert reduced["c"] is None
+
+
+def _resume_at_world_size_one(path: pathlib.Path, result: dict) -> None:
+    """The world-size-2 zip, loaded in this plain process: the ranks' final state, and it trains on."""
+    from sb3_worldvln.env_util import make_vec_env
+    from sb3_worldvln.grpo import GRPO
+
+    model = GRPO.load(path, env=make_vec_env("worldvln/UAVFlow-v0", n_envs=4, env_kwargs=ENV))
+    assert [module_digest(model.policy), module_digest(model.ref_policy)] == result["states"][-1]
+    assert model.num_timesteps == result["num_timesteps"]
+    model.learn(8, reset_num_timesteps=False)
+    assert model.num_timesteps >= result["num_timesteps"] + 8
 
 
 @pytest.mark.parametrize("algo", ["grpo", "ppo"])
@@ -199,3 +213,21 @@ def test_config_from_yaml_and_flags(tmp_path):
         parse_args(["--config", str(path)])
     with pytest.raises(ValueError, match="multiple of group_size=4"):
         parse_args(["--n-envs", "6"])
+
+
+def test_placement_from_torchrun_variables(monkeypatch):
+    from sb3_worldvln.distributed import init_distributed, torchrun_placement
+
+    for name in ("RANK", "WORLD_SIZE", "LOCAL_RANK"):
+        monkeypatch.delenv(name, raising=False)
+    assert torchrun_placement() == (0, 1, 0)
+    monkeypatch.setenv("RANK", "1")
+    with pytest.raises(ValueError, match="only \\['RANK'\\] are set"):
+        torchrun_placement()
+    monkeypatch.setenv("WORLD_SIZE", "1")
+    monkeypatch.setenv("LOCAL_RANK", "0")
+    with pytest.raises(ValueError, match="valid is 0 <= RANK < WORLD_SIZE"):
+        torchrun_placement()
+    monkeypatch.setenv("RANK", "0")
+    ctx = init_distributed("cpu")  # world size 1: no process group, every helper a no-op
+    assert (ctx.rank, ctx.world_size, ctx.is_main, ctx.active) == (0, 1, True, False)
