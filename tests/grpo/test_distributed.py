@@ -164,7 +164,8 @@ def _resume_at_world_size_one(path: pathlib.Path, result: dict) -> None:
     from sb3_worldvln.env_util import make_vec_env
     from sb3_worldvln.grpo import GRPO
 
-    model = GRPO.load(path, env=make_vec_env("worldvln/UAVFlow-v0", n_envs=4, env_kwargs=ENV))
+    env = make_vec_env("worldvln/UAVFlow-v0", n_envs=4, env_kwargs=ENV)
+    model = GRPO.load(path, env=env, tensorboard_log=None)  # the zip names rank 0's relative folder
     assert [module_digest(model.policy), module_digest(model.ref_policy)] == result["states"][-1]
     assert model.num_timesteps == result["num_timesteps"]
     model.learn(8, reset_num_timesteps=False)
