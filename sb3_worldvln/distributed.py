@@ -18,10 +18,12 @@ unchanged (and exactly as before) in one plain process:
 Why flat buckets rather than ``DistributedDataParallel``: DDP all-reduces from inside the forward
 pass of the module it wraps, but SB3 calls its policy's methods (``evaluate_actions``,
 ``evaluate_segment``) directly, never a wrapper's ``forward``. One all-reduce per bucket of up to
-:data:`BUCKET_BYTES` after ``backward`` costs what DDP's buckets cost without its overlap of the
-reduction with the backward pass, which for these models (0.2M to 43M parameters) is a few percent
-of an optimizer step; in exchange it needs no wrapper, supports parameters that some ranks leave
-without a gradient, and weighs ranks by how many samples their minibatch held.
+:data:`BUCKET_BYTES` after ``backward`` moves the same bytes as DDP's buckets but does not overlap
+them with the backward pass (which hides at most the backward's own time): 1 to 2 % of an optimizer
+step for the ``tiny`` and ``small`` presets (0.2M and 0.7M trainable parameters) on loopback; ``base``
+(50M) on slow links is bound by the all-reduce either way (``docs/scaling.md``). In exchange it needs
+no wrapper, supports parameters that some ranks leave without a gradient, and weighs ranks by how
+many samples their minibatch held.
 """
 
 from __future__ import annotations
