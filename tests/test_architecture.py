@@ -16,7 +16,7 @@ LAYERS: dict[str, tuple[int, tuple[str, ...]]] = {
     "experiments": (4, ("sb3_worldvln.experiments", "sb3_worldvln.bench")),
     "training": (3, ("sb3_worldvln.sft", "sb3_worldvln.grpo", "sb3_worldvln.evaluation", "sb3_worldvln.bc",
                      "sb3_worldvln.average", "sb3_worldvln.checkpoints",
-                     "sb3_worldvln.episodes")),
+                     "sb3_worldvln.episodes", "sb3_worldvln.distributed", "sb3_worldvln.data_parallel")),
     "policy": (2, ("sb3_worldvln.policy", "sb3_worldvln.features", "sb3_worldvln.distributions",
                    "sb3_worldvln.vocabulary", "sb3_worldvln.mlp_baseline", "sb3_worldvln.env_util")),
     "model": (1, ("sb3_worldvln.model",)),
