@@ -27,6 +27,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "sim-vehicle": ("sb3_worldvln.envs.mavlink.sim_cli", "run a simulated PX4/ArduPilot MAVLink vehicle"),
     "eval": ("sb3_worldvln.commands.eval", "evaluate a model or baseline on a split: paper tables, JSON, markdown"),
     "average": ("sb3_worldvln.commands.average", "average the policy weights of snapshots of one run into one zip"),
+    "train": ("sb3_worldvln.commands.train",
+              "GRPO or PPO with the WorldVLN policy; under torchrun, data-parallel on N processes"),
     "zoo": ("sb3_worldvln.commands.zoo", "rl_zoo3 train / enjoy (and -optimize) with GRPO registered"),
 }
 

@@ -1,9 +1,10 @@
-"""GRPO or PPO with the WorldVLN policy on N processes: the entry point to launch with torchrun.
+"""GRPO or PPO with the WorldVLN policy on N processes: the run behind ``sb3-worldvln train``, which
+torchrun launches once per process.
 
 ::
 
-    torchrun --nproc_per_node 2 -m sb3_worldvln.grpo.distributed_train --config run.yml
-    torchrun --nproc_per_node 2 -m sb3_worldvln.grpo.distributed_train --env-id worldvln/UAVFlow-v0 \\
+    torchrun --nproc_per_node 2 -m sb3_worldvln.cli train --config run.yml
+    torchrun --nproc_per_node 2 -m sb3_worldvln.cli train --env-id worldvln/UAVFlow-v0 \\
         --preset small --n-envs 16 --group-size 4 --timesteps 200000 --save-path runs/grpo_ddp
 
 (multi-node: ``torchrun --nnodes 2 --node_rank R --rdzv_backend c10d --rdzv_endpoint HOST:PORT ...``, see
@@ -19,11 +20,8 @@ ids), seeded ``seed + rank``; the algorithm (:class:`~sb3_worldvln.grpo.GRPO` or
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import pathlib
-import sys
-from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -32,7 +30,7 @@ from stable_baselines3.common.callbacks import BaseCallback, CheckpointCallback
 from stable_baselines3.common.on_policy_algorithm import OnPolicyAlgorithm
 from stable_baselines3.common.type_aliases import MaybeCallback
 
-from sb3_worldvln.distributed import DistContext, init_distributed, main_process_only, shutdown
+from sb3_worldvln.distributed import DistContext, init_distributed, main_process_only
 
 ALGOS = ("grpo", "ppo")
 
@@ -160,40 +158,3 @@ def train(config: DistributedTrainConfig, callback: MaybeCallback = None) -> OnP
     model.learn(config.timesteps, callback=[*callbacks_of(config, ctx), *extra], tb_log_name=config.algo.upper())
     model.save(pathlib.Path(config.save_path) / "model")  # rank 0 only
     return model
-
-
-def parse_args(argv: Sequence[str] | None = None) -> DistributedTrainConfig:
-    """The config of a command line: ``--config`` yaml (optional), then the flags that were given."""
-    parser = argparse.ArgumentParser(prog="python -m sb3_worldvln.grpo.distributed_train",
-                                     description=__doc__.splitlines()[0])
-    parser.add_argument("--config", help="yaml of DistributedTrainConfig fields")
-    for f in dataclasses.fields(DistributedTrainConfig):
-        flag = "--" + f.name.replace("_", "-")
-        if f.type in ("bool",):
-            parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=None)
-        elif f.name in ("env_kwargs", "algo_kwargs"):
-            parser.add_argument(flag, type=yaml.safe_load, default=None, help="a yaml mapping, e.g. '{height: 64}'")
-        else:
-            kind = {"int": int, "float": float}.get(str(f.type), str)
-            parser.add_argument(flag, type=kind, default=None)
-    args = vars(parser.parse_args(argv))
-    path = args.pop("config")
-    overrides = {k: v for k, v in args.items() if v is not None}
-    return DistributedTrainConfig.from_yaml(path, **overrides) if path else DistributedTrainConfig(**overrides)
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    try:
-        config = parse_args(argv)
-    except ValueError as err:
-        print(f"distributed_train: error: {err}", file=sys.stderr)
-        return 2
-    try:
-        train(config)
-    finally:
-        shutdown()
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

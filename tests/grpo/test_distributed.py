@@ -15,8 +15,11 @@ from stable_baselines3.common.callbacks import BaseCallback
 pytest.importorskip("sb3_worldvln.envs.vec_env")
 pytest.importorskip("sb3_worldvln.policy")
 
+from sb3_worldvln.cli import build_parser  # noqa: E402
+from sb3_worldvln.commands.train import config_of  # noqa: E402
 from sb3_worldvln.distributed import DistContext, all_reduce_gradients, module_digest  # noqa: E402
-from sb3_worldvln.grpo.distributed_train import DistributedTrainConfig, parse_args, train  # noqa: E402
+from sb3_worldvln.errors import UsageError  # noqa: E402
+from sb3_worldvln.grpo.distributed_train import DistributedTrainConfig, train  # noqa: E402
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
@@ -203,17 +206,31 @@ def test_world_size_one_is_the_plain_run(tmp_path, monkeypatch, algo):
     assert launched.model.num_timesteps == plain.num_timesteps
 
 
+def _cli_config(*argv):
+    return config_of(build_parser(["train"]).parse_args(["train", *argv]))
+
+
 def test_config_from_yaml_and_flags(tmp_path):
     path = tmp_path / "run.yml"
     path.write_text("algo: ppo\npreset: tiny\nn_envs: 8\nenv_kwargs: {height: 32}\n")
-    config = parse_args(["--config", str(path), "--n-envs", "4", "--no-tensorboard", "--algo-kwargs", "{kl_coef: 0.1}"])
+    config = _cli_config("--config", str(path), "--n-envs", "4", "--no-tensorboard", "--algo-kwargs", "{kl_coef: 0.1}")
     assert (config.algo, config.preset, config.n_envs, config.tensorboard) == ("ppo", "tiny", 4, False)
     assert config.env_kwargs == {"height": 32} and config.algo_kwargs == {"kl_coef": 0.1}
     path.write_text("n_env: 8\n")
-    with pytest.raises(ValueError, match="unknown keys \\['n_env'\\]"):
-        parse_args(["--config", str(path)])
-    with pytest.raises(ValueError, match="multiple of group_size=4"):
-        parse_args(["--n-envs", "6"])
+    with pytest.raises(UsageError, match="unknown keys \\['n_env'\\]"):
+        _cli_config("--config", str(path))
+    with pytest.raises(UsageError, match="multiple of group_size=4"):
+        _cli_config("--n-envs", "6")
+    with pytest.raises(UsageError, match="is not a yaml mapping"):
+        _cli_config("--env-kwargs", "64")
+
+
+def test_cli_errors_are_one_line_with_exit_2(tmp_path, capsys):
+    from sb3_worldvln.cli import main
+
+    assert main(["train", "--n-envs", "6"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "multiple of group_size=4" in err
 
 
 def test_placement_from_torchrun_variables(monkeypatch):
