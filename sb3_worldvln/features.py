@@ -89,6 +89,27 @@ class ObservationContext:
     last_latent: torch.Tensor
 
 
+@dataclass
+class WorldModelInputs:
+    """One batch as the world model reads it (:meth:`WorldVLNExtractor.world_model_inputs`).
+
+    :param text: (B, L', text_width) encoded instruction, L' <= L the columns some instruction uses.
+    :param text_mask: (B, L') bool, True at real tokens.
+    :param state: (B, S), or None when the model reads no state.
+    :param tokens: per clip (first frame, then clips oldest first), per scale (B, t_c, rows, cols) int64.
+    :param latents: per clip (B, t_c, C, h, w) quantised latents, split as ``tokens``.
+    :param end_frames: per observed clip its newest frame (B, H, W, 3) in [0, 255]; None without a frame
+        stem (or without frames).
+    """
+
+    text: torch.Tensor
+    text_mask: torch.Tensor
+    state: torch.Tensor | None
+    tokens: list[list[torch.Tensor]]
+    latents: list[torch.Tensor]
+    end_frames: list[torch.Tensor] | None
+
+
 class WorldVLNExtractor(BaseFeaturesExtractor):
     """Encodes a WorldVLN Dict observation; ``forward`` gives the world model's pooled context features.
 
@@ -152,24 +173,60 @@ class WorldVLNExtractor(BaseFeaturesExtractor):
         """Tokens per clip, per scale (B, t_c, rows, cols) of a video (B, 1 + n * r, H, W, 3): the
         teacher-forcing input of :meth:`WorldModel.forward` (e.g. an observation's frames followed by
         the next segment's K frames gives [first frame, context clips..., target clip])."""
-        per_scale = [self.split_clips(ids) for ids in self.tokenizer.encode(frames)]
-        return [list(scales) for scales in zip(*per_scale)]
+        return self._tokens_per_clip(self.tokenizer.encode(frames))
+
+    def _tokens_per_clip(self, tokens: list[torch.Tensor]) -> list[list[torch.Tensor]]:
+        """Per scale (B, T_lat, rows, cols) token ids -> per clip, per scale (B, t_c, rows, cols)."""
+        return [list(scales) for scales in zip(*(self.split_clips(ids) for ids in tokens))]
 
     def clip_latents(self, frames: torch.Tensor) -> list[torch.Tensor]:
         """Observed clips (first frame, then context clips oldest first), each (B, t, C, h, w)."""
         return self.split_clips(self.tokenizer.embed(self.tokenizer.encode(frames)))
 
-    def context(self, obs: dict[str, torch.Tensor]) -> ObservationContext:
-        """Encode a (preprocessed) observation batch into the world model's cached context."""
-        ids = obs["instruction"]
+    def world_model_inputs(
+        self,
+        instruction: torch.Tensor,
+        state: torch.Tensor | None = None,
+        frames: torch.Tensor | None = None,
+        tokens: list[torch.Tensor] | None = None,
+    ) -> WorldModelInputs:
+        """One batch as the world model reads it: the policy's :meth:`context` and stage 1's losses
+        both go through here, so they split clips and trim instructions the same way.
+
+        :param instruction: (B, L) token ids, 0 the padding (float from SB3 buffers is fine).
+        :param state: (B, S), or None; ignored when ``config.state_dim == 0``.
+        :param frames: (B, 1 + n * r, H, W, 3) observed frames in [0, 255]: tokenized when ``tokens`` is
+            None, and the source of each observed clip's newest frame with a frame stem.
+        :param tokens: per scale (B, T_lat, rows, cols) int64 token ids of the clips, e.g. a
+            :class:`~sb3_worldvln.sft.data.TokenCache` batch, whose target clip follows the observed
+            ones (default: ``frames`` tokenized).
+        """
         # Trailing padding is masked everywhere, so dropping the columns no instruction uses is exact
         # and saves world-model tokens (most instructions use well under half of the L ids).
-        used = int((ids != 0).any(0).nonzero().max().item()) + 1 if bool((ids != 0).any()) else 1
-        text, text_mask = self.text_encoder(ids[:, :used])
-        state = obs["state"] if self.config.state_dim else None
-        latents = self.clip_latents(obs["frames"])
-        cache = self.world_model.context(text, text_mask, state, latents, self.clip_end_frames(obs["frames"]))
-        return ObservationContext(cache, cache.features, latents[-1][:, -1:])
+        used = int((instruction != 0).any(0).nonzero().max().item()) + 1 if bool((instruction != 0).any()) else 1
+        text, text_mask = self.text_encoder(instruction[:, :used])
+        if tokens is None:
+            if frames is None:
+                raise ValueError("pass frames or tokens")
+            tokens = self.tokenizer.encode(frames)
+        end_frames = None
+        if frames is not None and self.config.frame_stem_downsample:
+            end_frames = self.clip_end_frames(frames)
+        return WorldModelInputs(
+            text=text,
+            text_mask=text_mask,
+            state=state if self.config.state_dim else None,
+            tokens=self._tokens_per_clip(tokens),
+            latents=self.split_clips(self.tokenizer.embed(tokens)),
+            end_frames=end_frames,
+        )
+
+    def context(self, obs: dict[str, torch.Tensor]) -> ObservationContext:
+        """Encode a (preprocessed) observation batch into the world model's cached context."""
+        inputs = self.world_model_inputs(obs["instruction"], obs.get("state"), obs["frames"])
+        cache = self.world_model.context(inputs.text, inputs.text_mask, inputs.state, inputs.latents,
+                                         inputs.end_frames)
+        return ObservationContext(cache, cache.features, inputs.latents[-1][:, -1:])
 
     def forward(self, observations: dict[str, torch.Tensor]) -> torch.Tensor:
         """(B, wm_width) pooled world-model context features."""

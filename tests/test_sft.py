@@ -4,7 +4,6 @@ import re
 import subprocess
 import sys
 import time
-from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -20,6 +19,8 @@ from sb3_worldvln.envs.vec_env import AerialVLNVecEnv
 from sb3_worldvln.eval_cli import load_model
 from sb3_worldvln.sft import DemoData, SFTConfig, Trainer, collect_demonstrations, observation_frames
 from sb3_worldvln.sft.data import GOAL_SCALE_M, demo_goals, goal_in_body_frame
+from sb3_worldvln.sft.hooks import PlanLine
+from sb3_worldvln.sft.state import BestTokenizer, PhaseStats
 from sb3_worldvln.sft.train import CHECKPOINT, MODEL_ZIP, TOKENIZER_ZIP, raw_path, snapshot_path
 
 ENV = dict(height=32, width=32)
@@ -317,7 +318,7 @@ def test_tokenizer_is_frozen_at_its_best_smoothed_reconstruction(demos, tmp_path
     def scripted_step(index):  # the weight counts the steps; the loss dips over steps 101-150, then spikes
         with torch.no_grad():
             weight.add_(1.0)
-        step = trainer.state["step"] + 1
+        step = trainer.state.step + 1
         return {"reconstruction": 1.0 if step <= 100 else 0.1 if step <= 150 else 5.0}
 
     trainer.tokenizer_step = scripted_step
@@ -336,12 +337,12 @@ def test_tokenizer_is_frozen_at_its_best_smoothed_reconstruction(demos, tmp_path
 def test_checkpoint_carries_the_tokenizer_phases_best_weights(demos, tmp_path):
     trainer = Trainer(DemoData(demos), tmp_path, _config(), progress=False)
     weights = {k: torch.full_like(v, 0.5) for k, v in trainer.tokenizer.state_dict().items()}
-    trainer.best_tokenizer = {"step": 75, "reconstruction": 0.02, "weights": weights}
+    trainer.state.best_tokenizer = BestTokenizer(75, 0.02, weights)
     trainer.save_checkpoint()
     resumed = Trainer(DemoData(demos), tmp_path, _config(), progress=False)
     assert resumed.load_checkpoint()
-    assert (resumed.best_tokenizer["step"], resumed.best_tokenizer["reconstruction"]) == (75, 0.02)
-    for key, value in resumed.best_tokenizer["weights"].items():
+    assert (resumed.state.best_tokenizer.step, resumed.state.best_tokenizer.reconstruction) == (75, 0.02)
+    for key, value in resumed.state.best_tokenizer.weights.items():
         torch.testing.assert_close(value, weights[key])
 
 
@@ -363,7 +364,7 @@ def test_tokenizer_from_freezes_another_runs_tokenizer_and_reads_its_tokens(demo
     borrower.run()
     for key, value in borrower.tokenizer.state_dict().items():
         torch.testing.assert_close(value, expected[key], rtol=0, atol=0)
-    assert borrower.state["phase_stats"]["tokenizer"] == {"steps": 0, "seconds": 0.0}
+    assert borrower.state.phase_stats["tokenizer"] == PhaseStats(0, 0.0)
     assert not (tmp_path / "borrower" / TOKENIZER_ZIP).exists()  # nothing of its own to lend
     assert not any(p.requires_grad for p in borrower.tokenizer.parameters())
     with np.load(tmp_path / "source" / "tokens.npz") as a, np.load(tmp_path / "borrower" / "tokens.npz") as b:
@@ -391,10 +392,9 @@ def test_tokenizer_from_refuses_a_tokenizer_built_otherwise(demos, tmp_path):
 
 def _start_main(trainer, cache_seconds: float) -> None:
     """The trainer at the start of its main phase, the token cache having taken ``cache_seconds``."""
-    trainer.state["phase_stats"]["cache"] = {"steps": 0, "seconds": cache_seconds}
-    trainer.state.update(phase="main", step=0, elapsed=0.0)
-    trainer.writer = SimpleNamespace(add_scalar=lambda *args: None)
-    trainer._last_checkpoint = time.perf_counter()
+    trainer.state.phase_stats["cache"] = PhaseStats(0, cache_seconds)
+    trainer.state.start_phase("main")
+    trainer.hooks = [PlanLine()]  # the plan line alone: no log or checkpoint is written
 
 
 def _counting_step(seconds: float = 0.0):
@@ -409,15 +409,15 @@ def test_main_phase_runs_its_floor_when_the_token_cache_ate_its_budget(demos, tm
     budget = trainer.config.phase_seconds("main")
     _start_main(trainer, budget + 5)
     trainer._loop("main", _counting_step(), 8)
-    assert trainer.state["step"] == 3  # the floor: the saved policy has trained
+    assert trainer.state.step == 3  # the floor: the saved policy has trained
     line, = capsys.readouterr().out.splitlines()
     assert line.startswith(f"[sft] main phase: 0 s of its planned {budget:.0f} s left after caching the tokens "
                            f"({budget + 5:.0f} s): this machine is too slow for the planned 30-minute budget")
     assert "runs its floor of 3 steps" in line
-    trainer.state.update(step=0, elapsed=0.0)
+    trainer.state.start_phase("main")
     trainer.config.min_main_steps = 0  # the clock alone: no time, no step
     trainer._loop("main", lambda: pytest.fail("no main step fits the budget"), 8)
-    assert trainer.state["step"] == 0
+    assert trainer.state.step == 0
 
 
 def test_main_phase_prints_its_step_estimate_and_overrun(demos, tmp_path, capsys):
@@ -425,13 +425,13 @@ def test_main_phase_prints_its_step_estimate_and_overrun(demos, tmp_path, capsys
     _start_main(trainer, 1.0)
     trainer._loop("main", _counting_step(), 8)
     line, = capsys.readouterr().out.splitlines()
-    assert trainer.state["step"] == 4 and "steps at" in line and "too slow" not in line
+    assert trainer.state.step == 4 and "steps at" in line and "too slow" not in line
     planned = trainer.config.phase_seconds("main")
     _start_main(trainer, planned - 0.02)  # 20 ms left
     trainer.config.min_main_steps = 5
     trainer.config.max_steps = {}
     trainer._loop("main", _counting_step(0.01), 8)
-    assert trainer.state["step"] == 5
+    assert trainer.state.step == 5
     line, = capsys.readouterr().out.splitlines()
     assert re.search(r"about [0-2] steps at 0\.0\d s/step: this machine is too slow .* "
                      r"floor of 5 steps, about \d+ s over", line)
@@ -441,8 +441,8 @@ def test_checkpoint_resume_continues_the_step_count(demos, tmp_path):
     cfg = _config(teacher=True)
     first = Trainer(DemoData(demos), tmp_path, cfg, progress=False)
     first.run()
-    assert first.state["phase_stats"]["main"]["steps"] == 3
-    assert first.state["total_steps"] == 2 + 2 + 2 + 3
+    assert first.state.phase_stats["main"].steps == 3
+    assert first.state.total_steps == 2 + 2 + 2 + 3
     saved = {k: v.clone() for k, v in first.policy.state_dict().items()}
 
     more = _config(teacher=True, max_steps=dict(tokenizer=2, teacher=2, align=2, main=5))
@@ -450,13 +450,13 @@ def test_checkpoint_resume_continues_the_step_count(demos, tmp_path):
     assert second.load_checkpoint()
     for key, value in second.policy.state_dict().items():
         torch.testing.assert_close(value, saved[key])
-    assert second.optimizers["main"].state_dict()["state"]  # Adam moments came back
+    assert second.state.optimizers["main"].state_dict()["state"]  # Adam moments came back
     # A finished run resumed with a larger main budget trains on from main step 3, nothing else again.
     third = Trainer(DemoData(demos), tmp_path, more, progress=False)
     third.run(resume=True)
-    assert third.state["phase_stats"]["main"]["steps"] == 5
-    assert third.state["phase_stats"]["tokenizer"]["steps"] == 2
-    assert third.state["total_steps"] == 2 + 2 + 2 + 5
+    assert third.state.phase_stats["main"].steps == 5
+    assert third.state.phase_stats["tokenizer"].steps == 2
+    assert third.state.total_steps == 2 + 2 + 2 + 5
 
 
 def test_resume_mid_run_restarts_where_it_stopped(demos, tmp_path):
@@ -464,12 +464,12 @@ def test_resume_mid_run_restarts_where_it_stopped(demos, tmp_path):
     Trainer(DemoData(demos), tmp_path, _config(max_steps=dict(tokenizer=2, main=0)), progress=False).run()
     trainer = Trainer(DemoData(demos), tmp_path, _config(), progress=False)
     trainer.load_checkpoint()
-    trainer.state.update(phase="main", step=0, elapsed=0.0)
+    trainer.state.start_phase("main")
     trainer.save_checkpoint()
     resumed = Trainer(DemoData(demos), tmp_path, _config(), progress=False)
     resumed.run(resume=True)
-    assert resumed.state["phase_stats"]["main"]["steps"] == 3
-    assert resumed.state["phase_stats"]["tokenizer"]["steps"] == 2  # not trained again
+    assert resumed.state.phase_stats["main"].steps == 3
+    assert resumed.state.phase_stats["tokenizer"].steps == 2  # not trained again
     assert os.path.exists(tmp_path / CHECKPOINT)
 
 
@@ -499,8 +499,9 @@ def test_weight_average_is_the_saved_model_and_resumes(demos, tmp_path):
     config = _config(max_steps=dict(tokenizer=2, main=5), average_from_minutes=0, average_every=2)
     trainer = Trainer(DemoData(demos), tmp_path, config, progress=False)
     samples = []
-    add = trainer.weight_average.add
-    trainer.weight_average.add = lambda state: (samples.append({k: v.clone() for k, v in state.items()}), add(state))
+    average = trainer.state.weight_average
+    add = average.add
+    average.add = lambda state: (samples.append({k: v.clone() for k, v in state.items()}), add(state))
     model = trainer.run()
     assert len(samples) == trainer.report["weight_average_samples"] == 2
     raw = PPO.load(raw_path(tmp_path / MODEL_ZIP), device="cpu").policy.state_dict()
@@ -517,7 +518,7 @@ def test_weight_average_is_the_saved_model_and_resumes(demos, tmp_path):
     resumed = Trainer(DemoData(demos), tmp_path, _config(max_steps=dict(tokenizer=2, main=7),
                                                          average_from_minutes=0, average_every=2), progress=False)
     resumed.run(resume=True)
-    assert resumed.weight_average.count == 3
+    assert resumed.state.weight_average.count == 3
     assert resumed.report["weight_average_samples"] == 3
 
 
@@ -615,7 +616,7 @@ def test_tokenizer_stability_replays_the_sft_tokenizer_phase(demos, tmp_path):
     for key, value in trainer.tokenizer.state_dict().items():
         torch.testing.assert_close(saved[key], value, rtol=0, atol=0)
     # The same batches and updates as the run's tokenizer phase: its smoothed loss to the last digit.
-    assert records[1]["final_reconstruction"] == trainer.state["loss_ema"]["tokenizer"]["reconstruction"]
+    assert records[1]["final_reconstruction"] == trainer.state.loss_ema["tokenizer"]["reconstruction"]
     for record in records:
         assert record["steps"] == 30 and record["collapse_step"] is None  # warmup 100: no call yet
         assert [t["step"] for t in record["trace"]] == [10, 20, 30]
@@ -850,7 +851,7 @@ def test_cosine_lr_decays_from_lr_to_the_final_ratio_over_the_main_budget(demos,
     seen, main_step = [], trainer.main_step
 
     def recording_step(index):
-        seen.append(trainer.optimizers["main"].param_groups[0]["lr"])
+        seen.append(trainer.optimizer("main").param_groups[0]["lr"])
         return main_step(index)
 
     trainer.main_step = recording_step
