@@ -73,7 +73,8 @@ class KeepBestTokenizer(Hook):
 
     def on_step(self, trainer: Trainer, scalars: dict[str, float], seconds: float) -> None:
         state = trainer.state
-        if not trainer.config.tokenizer_keep_best or state.phase != "tokenizer" or state.step < 2 * TOKENIZER_BEST_EVERY or state.step % TOKENIZER_BEST_EVERY:
+        looks = state.step >= 2 * TOKENIZER_BEST_EVERY and state.step % TOKENIZER_BEST_EVERY == 0
+        if not (trainer.config.tokenizer_keep_best and state.phase == "tokenizer" and looks):
             return
         smoothed = state.loss_ema["tokenizer"]["reconstruction"]
         if state.best_tokenizer is None or smoothed < state.best_tokenizer.reconstruction:

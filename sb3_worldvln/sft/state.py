@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import io
 import os
+import pickle
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -26,6 +27,10 @@ from sb3_worldvln.sft.config import PHASES
 CHECKPOINT_FORMAT = 2
 MODULES = ("policy", "teacher", "goal_head", "language_head")
 _COUNTERS = ("phase", "step", "elapsed", "total_steps", "samples", "train_seconds")
+
+
+class CheckpointError(ValueError):
+    """A ``checkpoint.pt`` this version cannot read (the message is one line naming the fix)."""
 
 
 def smoothed_loss(average: float | None, value: float) -> float:
@@ -164,20 +169,29 @@ def save_checkpoint(path: str | os.PathLike, config: dict, state: TrainState, mo
 
 
 def load_checkpoint(path: str | os.PathLike) -> dict:
-    """The checkpoint at ``path`` as format 2 (:func:`upgrade_checkpoint`)."""
-    return upgrade_checkpoint(torch.load(path, map_location="cpu", weights_only=False), os.fspath(path))
+    """The checkpoint at ``path`` as format 2 (:func:`upgrade_checkpoint`).
+
+    :raises CheckpointError: a file ``torch.load`` cannot read, or not a stage-1 checkpoint.
+    """
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=False)
+    except (RuntimeError, EOFError, pickle.UnpicklingError) as error:
+        raise CheckpointError(f"{os.fspath(path)} is not readable ({type(error).__name__}: "
+                              f"{str(error).splitlines()[0] if str(error) else 'truncated'}); start the run afresh "
+                              "without --resume or in another --out") from None
+    return upgrade_checkpoint(payload, os.fspath(path))
 
 
 def upgrade_checkpoint(payload: dict, path: str = "checkpoint") -> dict:
     """``payload`` in format 2: as it is, or converted from format 1 (before the format had a number).
 
-    :raises ValueError: a payload that is neither (one line naming ``path`` and what this version reads).
+    :raises CheckpointError: a payload that is neither (one line naming ``path``, the formats read and the fix).
     """
     version = payload.get("format", 1) if isinstance(payload, dict) else None
     if version == CHECKPOINT_FORMAT:
         return payload
     if version != 1 or not {"state", "policy", "optimizers", "rng", "torch_rng"} <= set(payload):
-        raise ValueError(f"{path} is not a stage-1 checkpoint this version reads (format "
+        raise CheckpointError(f"{path} is not a stage-1 checkpoint this version reads (format "
                          f"{version!r}; valid: 1 or {CHECKPOINT_FORMAT}); start the run afresh without --resume "
                          "or in another --out")
     old = payload["state"]

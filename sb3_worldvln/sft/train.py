@@ -341,7 +341,7 @@ class Trainer:
     def load_checkpoint(self) -> bool:
         """Restore the last checkpoint of ``out_dir`` (of this or an older version); False if there is none.
 
-        :raises ValueError: if the file is not a checkpoint this version reads.
+        :raises ~sb3_worldvln.sft.state.CheckpointError: if the file is not a checkpoint this version reads.
         """
         path = os.path.join(self.out_dir, CHECKPOINT)
         if not os.path.exists(path):
