@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from sb3_worldvln.sft import DemoData, SFTConfig, Trainer, collect_demonstrations
-from sb3_worldvln.sft.hooks import default_hooks
+from sb3_worldvln.sft.hooks import Hook, default_hooks
 from sb3_worldvln.sft.state import CheckpointError, PhaseStats, load_checkpoint, upgrade_checkpoint
 from sb3_worldvln.sft.train import CHECKPOINT
 
@@ -67,7 +67,7 @@ def test_the_loss_trajectory_is_the_one_recorded_before_the_split_and_hooks_that
         demos, tmp_path, variant):
     # Only the hooks that change the run: the trainer itself writes nothing (what a data-parallel rank
     # other than 0 will do), and trains exactly as a run with every hook did before the split.
-    hooks = [hook for hook in default_hooks(progress=False) if not hook.writes_files]
+    hooks = [hook for hook in default_hooks(progress=False) if not hook.output_only]
     trainer = Trainer(DemoData(demos), tmp_path / "run", _config(**VARIANTS[variant]), progress=False, hooks=hooks)
     losses = _recording(trainer)
     trainer.run()
@@ -143,3 +143,32 @@ def test_an_unreadable_checkpoint_is_one_line_naming_the_fix(demos, tmp_path, co
     with pytest.raises(CheckpointError, match=message) as error:
         trainer.run(resume=True)
     assert "\n" not in str(error.value) and "without --resume" in str(error.value)
+
+
+class _Recorder(Hook):
+    """Every point the trainer calls, with the phase and step it stands at."""
+
+    def __init__(self):
+        self.calls = []
+        for point in ("on_run_start", "on_loop_start", "on_step", "on_loop_end", "on_evaluation", "on_phase_end",
+                      "on_run_end", "close"):
+            setattr(self, point, lambda trainer, *args, point=point: self.calls.append(
+                (point, trainer.state.phase, trainer.state.step)))
+
+
+def test_hooks_are_called_at_the_defined_points_in_order(demos, tmp_path):
+    recorder = _Recorder()
+    trainer = Trainer(DemoData(demos), tmp_path, _config(max_steps=dict(tokenizer=1, main=2)), progress=False,
+                      hooks=[recorder])
+    trainer.run()
+    loop = [("on_loop_start", "main", 0), ("on_step", "main", 1), ("on_step", "main", 2), ("on_loop_end", "main", 2)]
+    assert recorder.calls == [
+        ("on_run_start", "tokenizer", 0),
+        ("on_loop_start", "tokenizer", 0), ("on_step", "tokenizer", 1), ("on_loop_end", "tokenizer", 1),
+        ("on_phase_end", "tokenizer", 1),
+        ("on_phase_end", "cache", 0),
+        ("on_phase_end", "teacher", 0),  # no step: teacher=False gives it no time
+        ("on_phase_end", "align", 0),
+        *loop, ("on_phase_end", "main", 2),
+        ("on_run_end", "done", 2), ("close", "done", 2),
+    ]

@@ -2,6 +2,7 @@
 
 from sb3_worldvln.sft.data import DemoData, TokenCache
 from sb3_worldvln.sft.demos import DemoSpec, collect_demonstrations, observation_frames
+from sb3_worldvln.sft.state import TrainState
 from sb3_worldvln.sft.train import SFTConfig, Trainer, build_model, supervised_pretrain
 
 __all__ = [
@@ -9,6 +10,7 @@ __all__ = [
     "DemoSpec",
     "SFTConfig",
     "TokenCache",
+    "TrainState",
     "Trainer",
     "build_model",
     "collect_demonstrations",

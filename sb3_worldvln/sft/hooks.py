@@ -9,10 +9,10 @@ The points, in the order of a run (each method does nothing by default)::
     on_run_end                                                   (after the final evaluation)
     close                                                        (always, also after an error)
 
-Hooks with ``writes_files = True`` only write (logs, checkpoints, snapshots, model zips): dropping them
-leaves the training itself unchanged, so a process that must not write (all but one rank of a
-data-parallel run) runs the others alone. The others change the run (which tokenizer weights are kept,
-what the weight average holds) and must run in every process.
+Hooks with ``output_only = True`` only produce output (logs, printed lines, checkpoints, snapshots, model
+zips): dropping them leaves the training itself unchanged, so a process that must not write (all but one
+rank of a data-parallel run) runs the others alone, and writes no file. The others change the run (which
+tokenizer weights are kept, what the weight average holds, the evaluation history) and run in every process.
 """
 
 from __future__ import annotations
@@ -40,7 +40,7 @@ HISTORY = "history.json"
 class Hook:
     """Base class: override the points a hook acts at."""
 
-    writes_files: ClassVar[bool] = False
+    output_only: ClassVar[bool] = False
 
     def on_run_start(self, trainer: Trainer) -> None:
         pass
@@ -120,6 +120,8 @@ class PlanLine(Hook):
     """Prints the main phase's plan: what the clock allows after the token cache (see
     :func:`~sb3_worldvln.sft.budget.plan_line`)."""
 
+    output_only = True
+
     def on_loop_start(self, trainer: Trainer, budget: PhaseBudget) -> None:
         self.budget = budget
         if budget.plan_now:
@@ -135,7 +137,7 @@ class Logging(Hook):
     """Tensorboard scalars (``OUT/tb``) every ``log_every`` steps and of every evaluation, a progress bar
     per phase, and a line per evaluation."""
 
-    writes_files = True
+    output_only = True
 
     def __init__(self, progress: bool = True) -> None:
         self.progress, self.writer, self.bar, self.samples_per_step = progress, None, None, 1
@@ -183,7 +185,7 @@ class Snapshots(Hook):
     """Saves the policy as ``model_{m}min.zip`` once the run has trained ``m`` of ``snapshot_minutes``
     (a mark reached before the main phase is saved at its first step)."""
 
-    writes_files = True
+    output_only = True
 
     def on_step(self, trainer: Trainer, scalars: dict[str, float], seconds: float) -> None:
         state, marks = trainer.state, trainer.config.snapshot_minutes
@@ -199,7 +201,7 @@ class Checkpoints(Hook):
     """Writes ``checkpoint.pt`` every ``checkpoint_minutes``, at the end of every phase (after the cache
     phase with the token cache, ``tokens.npz``) and at the end of the run."""
 
-    writes_files = True
+    output_only = True
 
     def on_run_start(self, trainer: Trainer) -> None:
         self.last = time.perf_counter()
@@ -225,7 +227,7 @@ class Outputs(Hook):
     """Writes ``tokenizer.zip`` when the tokenizer phase ends (unless the tokenizer came from another
     zip), then ``model.zip`` and the run's report ``history.json`` at the end."""
 
-    writes_files = True
+    output_only = True
 
     def on_phase_end(self, trainer: Trainer, phase: str) -> None:
         if phase == "tokenizer" and trainer.config.tokenizer_from is None:
