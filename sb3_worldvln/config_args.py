@@ -69,7 +69,7 @@ def param_docs(cls: type) -> dict[str, str]:
 
 
 def _first_sentence(text: str) -> str:
-    text = text.replace("``", "")
+    text = re.sub(r":\w+:`~?([^`]+)`", r"\1", text.replace("``", ""))  # Sphinx roles read as their target
     match = re.search(r"\.(\s|$)", text)
     return (text[: match.start()] if match else text).strip().replace("%", "%%")
 

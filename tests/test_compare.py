@@ -64,3 +64,31 @@ def test_config_rejects_bad_values():
         CompareConfig(suite="city")
     with pytest.raises(ValueError, match="rl_timesteps=0"):
         CompareConfig(rl_timesteps=0)
+
+
+def test_cli_options_come_from_compare_config_with_todays_names_and_defaults():
+    from sb3_worldvln.cli import build_parser
+
+    parser = build_parser(["compare"])
+    sub = next(a for a in parser._actions if a.dest == "command").choices["compare"]
+    options = {a.option_strings[0]: a for a in sub._actions}
+    assert list(options) == ["-h", "--out", "--suite", "--methods", "--seeds", "--demo-episodes", "--sft-minutes",
+                             "--preset", "--rl-timesteps", "--eval-episodes", "--curve-points", "--instructions",
+                             "--eval-instructions", "--tokenizer", "--resolution", "--threads"]
+    defaults = CompareConfig()
+    args = parser.parse_args(["compare", "--seeds", "4", "5", "--resolution", "48", "--methods", "sft", "ppo_mlp"])
+    from sb3_worldvln.experiments.compare import COMPARE_ARGS
+
+    config = COMPARE_ARGS.build(args, height=args.resolution, width=args.resolution)
+    assert config.seeds == (4, 5) and config.methods == ("sft", "ppo_mlp") and (config.height, config.width) == (48, 48)
+    assert (config.demo_episodes, config.tokenizer, config.preset) == (defaults.demo_episodes, "hashed", "tiny")
+    assert options["--tokenizer"].choices == ("hashed", "glove", "minilm")
+
+
+def test_cli_bad_value_is_one_line_with_exit_2(capsys, tmp_path):
+    from sb3_worldvln.cli import main
+
+    assert main(["compare", "--out", str(tmp_path / "c"), "--demo-episodes", "0"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err == "sb3-worldvln compare: error: demo_episodes=0 must be >= 1"
+    assert not (tmp_path / "c").exists()

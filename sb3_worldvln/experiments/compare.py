@@ -33,6 +33,8 @@ import os
 import time
 from dataclasses import asdict, dataclass, field
 
+from sb3_worldvln.config_args import ConfigArgs, Flag
+from sb3_worldvln.errors import UsageError
 from sb3_worldvln.experiments.compare_report import curves_png, format_report, summarise
 from sb3_worldvln.io import atomic_save_model, atomic_write_bytes, atomic_write_text
 
@@ -367,29 +369,22 @@ class Comparison:
 
 
 # ------------------------------------------------------------------------------------------ CLI
+# The CompareConfig fields the command sets, in the order of its help; the others keep their defaults.
+COMPARE_ARGS = ConfigArgs(CompareConfig, (
+    "suite", "methods", "seeds", "demo_episodes", "sft_minutes", "preset", "rl_timesteps", "eval_episodes",
+    "curve_points", "instructions", "eval_instructions", "tokenizer",
+), {
+    "suite": Flag(choices=("uavflow", "indoor")),
+    "methods": Flag(choices=METHODS, help="the methods to run (default: all, in the report's order)"),
+    "preset": Flag(choices=("tiny", "small", "base"), help="WorldVLN model preset (default: %(default)s)"),
+    "tokenizer": Flag(choices=("hashed", "glove", "minilm")),
+})
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    defaults = CompareConfig()
     parser.add_argument("--out", default="compare_out", help="output folder (resumes a finished part)")
-    parser.add_argument("--suite", default=defaults.suite, choices=("uavflow", "indoor"))
-    parser.add_argument("--methods", nargs="+", default=list(defaults.methods), choices=METHODS)
-    parser.add_argument("--seeds", nargs="+", type=int, default=list(defaults.seeds))
-    parser.add_argument("--demo-episodes", type=int, default=defaults.demo_episodes)
-    parser.add_argument("--sft-minutes", type=float, default=defaults.sft_minutes)
-    parser.add_argument("--preset", default=defaults.preset, choices=("tiny", "small", "base"))
-    parser.add_argument("--rl-timesteps", type=int, default=defaults.rl_timesteps)
-    parser.add_argument("--eval-episodes", type=int, default=defaults.eval_episodes)
-    parser.add_argument("--curve-points", type=int, default=defaults.curve_points)
-    parser.add_argument("--resolution", type=int, default=defaults.height, help="frame height and width")
-    parser.add_argument("--instructions", default=defaults.instructions,
-                        help="phrasing trained on (demonstrations and RL): fixed, open (the train phrasings), mixed "
-                             "or a template file; never heldout (default: %(default)s)")
-    parser.add_argument("--eval-instructions", default=defaults.eval_instructions,
-                        help="phrasing of the curves and the final table: fixed, open, heldout, mixed or a template "
-                             "file (default: %(default)s)")
-    parser.add_argument("--tokenizer", default=defaults.tokenizer, choices=("hashed", "glove", "minilm"),
-                        help="instruction tokenizer of every env: hashed word ids, the GloVe vocabulary whose "
-                             "pretrained vectors the WorldVLN models read, or MiniLM word pieces read by its "
-                             "frozen encoder (extra minilm) (default: %(default)s)")
+    COMPARE_ARGS.add_to(parser)
+    parser.add_argument("--resolution", type=int, default=CompareConfig.height, help="frame height and width")
     parser.add_argument("--threads", type=int, default=None,
                         help="torch CPU threads (default: torch's choice; 1 on a machine shared with other jobs, "
                              "where 2 threads on a busy core ran stage 1 up to 20x slower)")
@@ -400,12 +395,10 @@ def run(args: argparse.Namespace) -> int:
         import torch
 
         torch.set_num_threads(args.threads)
-    config = CompareConfig(suite=args.suite, methods=tuple(args.methods), seeds=tuple(args.seeds),
-                           demo_episodes=args.demo_episodes, sft_minutes=args.sft_minutes, preset=args.preset,
-                           rl_timesteps=args.rl_timesteps, eval_episodes=args.eval_episodes,
-                           curve_points=args.curve_points, height=args.resolution, width=args.resolution,
-                           instructions=args.instructions, eval_instructions=args.eval_instructions,
-                           tokenizer=args.tokenizer)
+    try:
+        config = COMPARE_ARGS.build(args, height=args.resolution, width=args.resolution)
+    except ValueError as err:
+        raise UsageError(str(err).splitlines()[0]) from None
     report = Comparison(config, args.out).run()
     print("\n" + format_report(report, LABELS))
     print(f"\nwrote {args.out}/report.md, results.json, curves.png")
