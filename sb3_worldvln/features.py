@@ -203,7 +203,9 @@ class WorldVLNExtractor(BaseFeaturesExtractor):
         """
         # Trailing padding is masked everywhere, so dropping the columns no instruction uses is exact
         # and saves world-model tokens (most instructions use well under half of the L ids).
-        used = int((instruction != 0).any(0).nonzero().max().item()) + 1 if bool((instruction != 0).any()) else 1
+        # One host sync (nonzero and bool would make three): 1 + the last column any instruction uses.
+        columns = torch.arange(1, instruction.shape[1] + 1, device=instruction.device)
+        used = max(1, int((columns * (instruction != 0).any(0)).max())) if instruction.shape[1] else 1
         text, text_mask = self.text_encoder(instruction[:, :used])
         if tokens is None:
             if frames is None:

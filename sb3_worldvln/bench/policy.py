@@ -28,6 +28,7 @@ import torch
 from gymnasium import spaces
 
 from sb3_worldvln.bench.common import best_rate, print_table, write_json
+from sb3_worldvln.devices import resolve_device
 from sb3_worldvln.envs.config import InterfaceConfig
 from sb3_worldvln.envs.spaces import action_space, observation_space
 from sb3_worldvln.model.config import PRESETS, model_override
@@ -49,7 +50,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--compete", type=int, default=0, metavar="N",
                         help="also measure beside N CPU-bound competing processes (default 0: idle only)")
     parser.add_argument("--min-time", type=float, default=1.0, help="seconds per timed repeat")
-    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--device", default="cpu", help="cpu, cuda, cuda:N or auto (default: cpu)")
     parser.add_argument("--tokenizer", default="hashed", choices=("hashed", "glove", "minilm"),
                         help="instruction tokenizer of the spaces: glove gives the policy GloVe vectors, "
                              "minilm the frozen MiniLM encoder (cached per distinct instruction)")
@@ -71,19 +72,22 @@ def measure(policy: WorldVLNPolicy, batch: int, deterministic: bool, min_time: f
     obs["frames"] = torch.as_tensor(rng.integers(0, 256, obs["frames"].shape)).float().to(device)
     obs["instruction"][:, 20:] = 0  # typical instructions use fewer than half the ids
 
+    def finished() -> int:
+        if device.startswith("cuda"):  # CUDA kernels run asynchronously: time them to their end
+            torch.cuda.synchronize()
+        return batch
+
     def call() -> int:
         with torch.no_grad():
             policy.sample_segment(obs, deterministic=deterministic)
-        if device.startswith("cuda"):
-            torch.cuda.synchronize()
-        return batch
+        return finished()
 
     def encode_text() -> int:
         # Uncached: a distinct instruction's cost (a frozen encoder caches the ones it has seen).
         policy.extractor.text_encoder.clear_cache()
         with torch.no_grad():
             policy.extractor.text_encoder(obs["instruction"])
-        return batch
+        return finished()
 
     rate = best_rate(call, min_time_s=min_time)
     text_rate = best_rate(encode_text, min_time_s=min_time)
@@ -118,26 +122,27 @@ def competing(n: int) -> Iterator[None]:
 def run(args: argparse.Namespace) -> int:
     if args.compete < 0 or any(t < 0 for t in args.threads):
         raise SystemExit(f"--compete {args.compete} and --threads {args.threads} must be >= 0")
+    device = str(resolve_device(args.device))
     default_threads = torch.get_num_threads()
     obs_space, act_space = spaces_for(*args.resolution, args.segment_len, args.context_frames, args.tokenizer)
     records = []
     for preset in args.presets:
         torch.manual_seed(0)
         policy = WorldVLNPolicy(obs_space, act_space, lambda _: 1e-4, preset=preset,
-                                latent_sampling=args.latent_sampling, **dict(args.model)).to(args.device)
+                                latent_sampling=args.latent_sampling, **dict(args.model)).to(device)
         policy.set_training_mode(False)
         params = sum(p.numel() for p in policy.parameters())
         for threads in args.threads:
             torch.set_num_threads(threads or default_threads)
             for batch in args.batches:
                 record = {"preset": preset, "params": params, "threads": torch.get_num_threads(),
-                          "device": args.device, "latent_sampling": bool(args.latent_sampling),
+                          "device": device, "latent_sampling": bool(args.latent_sampling),
                           "tokenizer": obs_space["instruction"].tokenizer,
                           "model_overrides": dict(args.model)}
-                record.update(measure(policy, batch, not args.stochastic, args.min_time, args.device))
+                record.update(measure(policy, batch, not args.stochastic, args.min_time, device))
                 if args.compete:
                     with competing(args.compete):
-                        loaded = measure(policy, batch, not args.stochastic, args.min_time, args.device)
+                        loaded = measure(policy, batch, not args.stochastic, args.min_time, device)
                     record.update(competing_processes=args.compete,
                                   ms_per_segment_competing=loaded["ms_per_segment"])
                 records.append(record)

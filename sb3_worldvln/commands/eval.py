@@ -94,7 +94,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "calibrated (the expected centre without the soft targets' shortfall near +-1) "
                              "(default: the model's own, expected unless it was built otherwise)")
     parser.add_argument("--n-envs", type=int, default=16, help="episodes simulated side by side (default: 16)")
-    parser.add_argument("--device", default="cpu", help="torch device of the model (default: cpu)")
+    parser.add_argument("--device", default="cpu",
+                        help="torch device of the model: cpu, cuda, cuda:N or auto (default: cpu)")
     parser.add_argument("--json", default=None, metavar="OUT", help="write the results as JSON")
     parser.add_argument("--markdown", default=None, metavar="OUT.md", help="write the tables as markdown")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -106,7 +107,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     try:
         _check_args(args)
-        model = None if args.model in ev.BASELINES else load_model(args.model, args.device)
+        from sb3_worldvln.devices import resolve_device  # here: it imports torch, which a baseline never needs
+
+        device = str(resolve_device(args.device))
+        model = None if args.model in ev.BASELINES else load_model(args.model, device)
         env_config = _env_config(args, model)
         if args.deterministic_mode is not None:
             _set_deterministic_mode(model, args.deterministic_mode)

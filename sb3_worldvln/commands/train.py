@@ -61,10 +61,12 @@ def config_of(args: argparse.Namespace):
 
 
 def run(args: argparse.Namespace) -> int:
+    from sb3_worldvln.devices import resolve_device
     from sb3_worldvln.distributed import shutdown
     from sb3_worldvln.grpo.distributed_train import train
 
     config = config_of(args)
+    resolve_device(config.device)  # SB3 would quietly fall back to the CPU from a CUDA it does not find
     try:
         train(config)
     finally:

@@ -17,6 +17,7 @@ import numpy as np
 import torch as th
 from gymnasium import spaces
 
+from sb3_worldvln.devices import to_device
 from sb3_worldvln.grpo.advantages import group_advantages
 from sb3_worldvln.grpo.rewards import RewardConfig, segment_rewards
 
@@ -194,7 +195,7 @@ class GroupRolloutBuffer:
 
     def _samples(self, flat: np.ndarray) -> GroupRolloutSamples:
         def take(array: np.ndarray) -> th.Tensor:
-            return th.as_tensor(array.reshape(-1, *array.shape[3:])[flat], device=self.device)
+            return to_device(array.reshape(-1, *array.shape[3:])[flat], self.device)
 
         if isinstance(self.observations, dict):
             observations: TensorObs = {key: take(value) for key, value in self.observations.items()}

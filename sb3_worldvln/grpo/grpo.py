@@ -18,10 +18,11 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.policies import ActorCriticPolicy, BasePolicy, MultiInputActorCriticPolicy
 from stable_baselines3.common.save_util import load_from_zip_file, open_path
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
-from stable_baselines3.common.utils import FloatSchedule, check_for_correct_spaces, obs_as_tensor
+from stable_baselines3.common.utils import FloatSchedule, check_for_correct_spaces
 from stable_baselines3.common.vec_env import VecEnv, VecNormalize, unwrap_vec_wrapper
 
 from sb3_worldvln.data_parallel import DataParallelAlgorithm
+from sb3_worldvln.devices import obs_to_device
 from sb3_worldvln.distributed import all_reduce_gradients, all_reduce_values
 from sb3_worldvln.envs.instructions import check_training_source
 from sb3_worldvln.grpo.advantages import ADVANTAGE_MODES
@@ -448,7 +449,7 @@ class GRPO(DataParallelAlgorithm):
         for step in range(min(n_rollout_steps, buffer.n_steps)):
             steps += 1
             with th.no_grad():
-                obs_tensor = obs_as_tensor(obs, self.device)  # type: ignore[arg-type]
+                obs_tensor = obs_to_device(obs, self.device)  # type: ignore[arg-type]
                 actions, log_prob, extras = self._sample(obs_tensor)
                 ref_log_prob, _ = self._evaluate(self.ref_policy, obs_tensor, actions, extras)
             actions_np = actions.cpu().numpy()

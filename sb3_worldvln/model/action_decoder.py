@@ -77,10 +77,11 @@ _CALIBRATION_GRID = 4001  # values of y in [-1, 1]: interpolation error < 1e-6 a
 
 
 @functools.lru_cache(maxsize=16)
-def _expected_of_hl_gauss(n_bins: int, sigma_bins: float) -> tuple[torch.Tensor, torch.Tensor]:
-    """(grid values y, expected_action of their HL-Gauss targets f(y)), both (GRID,) float32 on the
-    CPU: the map a perfectly fit binned head applies to its targets, increasing in y."""
-    y = torch.linspace(-1, 1, _CALIBRATION_GRID)
+def _expected_of_hl_gauss(n_bins: int, sigma_bins: float, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+    """(grid values y, expected_action of their HL-Gauss targets f(y)), both (GRID,) float32 on
+    ``device``: the map a perfectly fit binned head applies to its targets, increasing in y. Cached per
+    device, so a GPU policy copies no grid per call."""
+    y = torch.linspace(-1, 1, _CALIBRATION_GRID, device=device)
     return y, expected_action(hl_gauss_targets(y, n_bins, sigma_bins).clamp_min(1e-30).log())
 
 
@@ -95,7 +96,7 @@ def calibrated_expected_action(logits: torch.Tensor, sigma_bins: float) -> torch
 
     :param sigma_bins: the HL-Gauss width the head was trained with (``config.hl_gauss_sigma``).
     """
-    grid, f = (t.to(logits.device) for t in _expected_of_hl_gauss(logits.shape[-1], float(sigma_bins)))
+    grid, f = _expected_of_hl_gauss(logits.shape[-1], float(sigma_bins), logits.device)
     x = expected_action(logits).clamp(f[0], f[-1]).contiguous()
     hi = torch.searchsorted(f, x).clamp(1, len(f) - 1)
     f0, f1 = f[hi - 1], f[hi]

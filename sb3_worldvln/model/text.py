@@ -185,10 +185,12 @@ class TextEncoder(nn.Module):
                 f"instruction ids must be (B, L), L <= {self.config.instruction_len}; got {tuple(ids.shape)}"
             )
         ids = ids.round().long() if ids.is_floating_point() else ids.long()
-        if ids.numel() and (ids.min() < 0 or ids.max() >= self.config.vocab_size):
+        # Both ends in one host sync (a GPU forward would otherwise wait twice).
+        low, high = torch.stack(torch.aminmax(ids)).tolist() if ids.numel() else (0, 0)
+        if low < 0 or high >= self.config.vocab_size:
             raise ValueError(
-                f"instruction ids must be in [0, {self.config.vocab_size}), got {ids.min().item()} to "
-                f"{ids.max().item()}; is vocab_size the env's?"
+                f"instruction ids must be in [0, {self.config.vocab_size}), got {low} to {high}; "
+                "is vocab_size the env's?"
             )
         valid = ids != 0
         if self.training:

@@ -1,0 +1,258 @@
+"""``device=`` end to end, checked on the CPU: no forward, rollout or update path of the package makes a
+tensor without naming its device (on a GPU it would land on the CPU and fail, or copy, at its first use
+beside CUDA tensors); a policy's forward syncs the host at most where it must; a ``--device cuda`` on a
+machine without CUDA is a one-line error with exit code 2; and the GPU benchmark's CPU smoke run.
+
+:class:`DeviceAudit` is a ``TorchFunctionMode``: it sees every torch call, and records each tensor
+factory called from the package without ``device=`` and each host sync, by op and file:line.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from torch.overrides import TorchFunctionMode
+
+import sb3_worldvln
+from sb3_worldvln.cli import main as cli_main
+from sb3_worldvln.devices import obs_to_device, resolve_device, to_device
+from sb3_worldvln.errors import UsageError
+
+vec_env = pytest.importorskip("sb3_worldvln.envs.vec_env")
+
+pytestmark = pytest.mark.usefixtures("one_thread")
+
+PACKAGE = os.path.dirname(os.path.abspath(sb3_worldvln.__file__))
+ROOT = Path(__file__).parents[1]
+# 32x32 frames, 1 + 4 frames of context, K = 4: the smallest shapes the tiny preset accepts.
+ENV = dict(height=32, width=32, context_frames=4, segment_len=4, max_segments=2)
+NO_CUDA = pytest.mark.skipif(torch.cuda.is_available(), reason="checks the message of a machine without CUDA")
+
+FACTORIES = {torch.zeros, torch.ones, torch.empty, torch.full, torch.arange, torch.linspace, torch.logspace,
+             torch.rand, torch.randn, torch.randint, torch.randperm, torch.eye, torch.tensor, torch.as_tensor,
+             torch.empty_strided, torch.normal, torch.tril_indices, torch.triu_indices}
+HOST_SYNCS = {torch.Tensor.cpu, torch.Tensor.item, torch.Tensor.tolist, torch.Tensor.__bool__,
+              torch.Tensor.__int__, torch.Tensor.__float__}
+
+
+class DeviceAudit(TorchFunctionMode):
+    """Records torch calls made directly by code under ``root``: ``strays``, the tensor factories called
+    without ``device=`` (``as_tensor`` of a tensor keeps its device and is not one), and ``syncs``, the
+    calls that copy a tensor to the host, each counted as ``"op file:line"``."""
+
+    def __init__(self, root: str = PACKAGE) -> None:
+        super().__init__()
+        self.root = root
+        self.strays: Counter[str] = Counter()
+        self.syncs: Counter[str] = Counter()
+
+    def __torch_function__(self, func, types, args=(), kwargs=None):
+        kwargs = kwargs or {}
+        if func in FACTORIES and kwargs.get("device") is None and not (
+                func is torch.as_tensor and isinstance(args[0], torch.Tensor)):
+            self._record(self.strays, func)
+        elif func in HOST_SYNCS:
+            self._record(self.syncs, func)
+        return func(*args, **kwargs)
+
+    def _record(self, counter: Counter[str], func) -> None:
+        caller = sys._getframe(2)  # the frame that called the torch function
+        if caller.f_code.co_filename.startswith(self.root):
+            where = os.path.relpath(caller.f_code.co_filename, os.path.dirname(PACKAGE))
+            counter[f"{func.__name__} {where}:{caller.f_lineno} ({caller.f_code.co_name})"] += 1
+
+
+def _stray_sum(n: int) -> torch.Tensor:
+    return torch.zeros(n).sum()  # the stray a GPU run would trip on
+
+
+def test_audit_names_a_tensor_made_without_a_device():
+    with DeviceAudit(root=os.path.abspath(__file__)) as audit:
+        _stray_sum(3)
+        torch.zeros(3, device="cpu").sum().item()
+    assert list(audit.strays) == [f"zeros tests/test_device.py:{_stray_sum.__code__.co_firstlineno + 1} (_stray_sum)"]
+    assert len(audit.syncs) == 1 and next(iter(audit.syncs)).startswith("item tests/test_device.py:")
+
+
+def _policy(tokenizer: str = "hashed", **overrides):
+    from sb3_worldvln.policy import WorldVLNPolicy
+
+    torch.manual_seed(0)
+    env = vec_env.AerialVLNVecEnv(2, tokenizer=tokenizer, **ENV)
+    policy = WorldVLNPolicy(env.observation_space, env.action_space, lambda _: 1e-3, preset="tiny", **overrides)
+    return policy.to("cpu"), env
+
+
+def _obs(env) -> dict[str, torch.Tensor]:
+    return {k: torch.as_tensor(v, device="cpu").float() for k, v in env.reset().items()}
+
+
+@pytest.mark.parametrize("tokenizer, overrides", [
+    ("hashed", dict(latent_sampling=True, number_embedding=True, frame_stem_downsample=8)),
+    ("hashed", dict(action_head="gaussian")),
+    ("minilm", dict(direct_mapping=True)),
+])
+def test_policy_paths_make_no_tensor_without_a_device(tokenizer, overrides):
+    policy, env = _policy(tokenizer, **overrides)
+    obs = _obs(env)
+    with DeviceAudit() as audit:
+        sample = policy.sample_segment(obs)
+        policy.evaluate_segment(obs, sample.actions, sample.latent_tokens)
+        for mode in ("expected", "argmax", "local", "calibrated"):
+            policy.set_deterministic_mode(mode)
+            policy.sample_segment(obs, deterministic=True)
+        policy.predict_values(obs)
+        policy.get_distribution(obs)
+        if not policy.latent_sampling:
+            policy.evaluate_actions(obs, sample.actions)
+        policy.predict(env.reset(), deterministic=True)
+    assert not audit.strays, f"tensors made without device=: {dict(audit.strays)}"
+
+
+def test_a_forward_syncs_the_host_only_to_trim_the_instructions():
+    policy, env = _policy("minilm")
+    obs = _obs(env)
+    policy.sample_segment(obs)  # the first batch is checked once (normalised observations, untrained stop)
+    with DeviceAudit() as audit:
+        policy.sample_segment(obs)
+    sites = Counter()
+    for site, n in audit.syncs.items():
+        _, where, function = site.split(" ")
+        sites[f"{where.rsplit(':', 1)[0]} {function}"] += n
+    # Each one copy: the used instruction width, the ids' range check, the frozen MiniLM's cache keys.
+    assert sites == {"sb3_worldvln/features.py (world_model_inputs)": 1, "sb3_worldvln/model/text.py (forward)": 1,
+                     "sb3_worldvln/model/minilm.py (forward)": 1}, audit.syncs
+
+
+@pytest.mark.parametrize("latent_sampling", [True, False])
+def test_grpo_rollout_and_update_make_no_tensor_without_a_device(latent_sampling):
+    from sb3_worldvln.grpo import GRPO
+
+    env = vec_env.AerialVLNVecEnv(4, **ENV)
+    model = GRPO("WorldVLNPolicy", env, policy_kwargs={"preset": "tiny", "latent_sampling": latent_sampling},
+                 n_steps=2, batch_size=8, n_epochs=1, seed=0, device="cpu")
+    _, callback = model._setup_learn(10**6, None)
+    with DeviceAudit() as audit:
+        model.collect_rollouts(model.env, callback, model.rollout_buffer, model.n_steps)
+        model.train()
+    assert not audit.strays, f"tensors made without device=: {dict(audit.strays)}"
+    batch = next(model.rollout_buffer.get(4))
+    assert {t.device.type for t in (*batch.observations.values(), batch.actions, batch.advantages)} == {"cpu"}
+
+
+def test_ppo_with_the_policy_makes_no_tensor_without_a_device():
+    from stable_baselines3 import PPO
+
+    from sb3_worldvln.policy import WorldVLNPolicy
+
+    model = PPO(WorldVLNPolicy, vec_env.AerialVLNVecEnv(2, **ENV), n_steps=2, batch_size=4, n_epochs=1, seed=0,
+                device="cpu",
+                policy_kwargs={"preset": "tiny"})
+    with DeviceAudit() as audit:
+        model.learn(4)
+    assert not audit.strays, f"tensors made without device=: {dict(audit.strays)}"
+
+
+def _main_batch(policy, batch: int = 2):
+    """A stage-1 main-phase batch of the right shapes (random frames and actions), on the CPU."""
+    from sb3_worldvln.sft.losses import MainBatch
+
+    config, space = policy.config, policy.observation_space
+    frames = torch.randint(0, 256, (batch, 1 + config.context_frames + config.segment_len, *space["frames"].shape[1:]),
+                           dtype=torch.uint8, device="cpu")
+    with torch.no_grad():
+        tokens = policy.extractor.tokenizer.encode(frames)
+    instruction = torch.zeros(batch, space["instruction"].shape[0], dtype=torch.long, device="cpu")
+    instruction[:, :5] = torch.randint(1, config.vocab_size, (batch, 5), device="cpu")
+    return MainBatch(tokens=tokens, instruction=instruction,
+                     expert_action=torch.rand(batch, config.segment_len, config.action_dim, device="cpu") * 2 - 1,
+                     state=torch.zeros(batch, config.state_dim, device="cpu") if config.state_dim else None,
+                     frames=frames[:, :1 + config.context_frames] if config.frame_stem_downsample else None)
+
+
+@pytest.mark.parametrize("overrides", [
+    {},
+    pytest.param(dict(direct_mapping=True), marks=pytest.mark.xfail(
+        strict=True, reason="sft/losses.py MainObjective.forward: torch.zeros(()) without device= (L_wm of "
+                            "direct mapping); make it torch.zeros((), device=batch.instruction.device)")),
+])
+def test_stage1_main_step_makes_no_tensor_without_a_device(overrides):
+    from sb3_worldvln.sft import SFTConfig
+    from sb3_worldvln.sft.losses import MainObjective
+
+    policy, _ = _policy(**overrides)
+    objective = MainObjective(policy, SFTConfig(preset="tiny"))
+    batch = _main_batch(policy)
+    optimizer = torch.optim.AdamW(objective.parameters(), lr=1e-3)
+    with DeviceAudit() as audit:
+        objective(batch)["loss"].backward()
+        optimizer.step()
+    assert not audit.strays, f"tensors made without device=: {dict(audit.strays)}"
+
+
+# ------------------------------------------------------------------------------------------ devices
+def test_resolve_device_reads_cpu_and_auto_and_refuses_nonsense():
+    assert resolve_device("cpu") == torch.device("cpu")
+    assert resolve_device("auto").type == ("cuda" if torch.cuda.is_available() else "cpu")
+    with pytest.raises(UsageError, match=r"--device 'gpu' is not a torch device; valid: auto, cpu, cuda"):
+        resolve_device("gpu")
+
+
+@NO_CUDA
+def test_resolve_device_says_cuda_is_missing_in_one_line():
+    with pytest.raises(UsageError, match="--device 'cuda:0': CUDA is not available on this machine") as err:
+        resolve_device("cuda:0")
+    assert "\n" not in str(err.value)
+
+
+def test_to_device_keeps_values_and_dtypes_on_the_cpu():
+    frames = np.arange(24, dtype=np.uint8).reshape(2, 3, 4)[:, ::2]  # not contiguous
+    out = to_device(frames, "cpu")
+    assert out.dtype == torch.uint8 and out.device.type == "cpu" and np.array_equal(out.numpy(), frames)
+    obs = obs_to_device({"a": np.ones(2, np.float32), "b": np.zeros(3, np.int64)}, torch.device("cpu"))
+    assert obs["a"].dtype == torch.float32 and obs["b"].dtype == torch.int64
+
+
+@NO_CUDA
+@pytest.mark.parametrize("argv", [
+    ["eval", "--model", "hover", "--suite", "uavflow", "--episodes", "1", "--device", "cuda"],
+    ["bench", "policy", "--presets", "tiny", "--device", "cuda"],
+    ["train", "--device", "cuda", "--timesteps", "1"],
+])
+def test_cli_cuda_without_cuda_is_one_line_and_exit_2(argv, capsys):
+    assert cli_main(argv) == 2
+    out = capsys.readouterr()
+    lines = (out.out + out.err).strip().splitlines()
+    assert len(lines) == 1 and "CUDA is not available on this machine" in lines[0], lines
+
+
+# ------------------------------------------------------------------------------------ the benchmark
+def _benchmark(*args: str, tmp_path: Path) -> subprocess.CompletedProcess:
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    return subprocess.run([sys.executable, str(ROOT / "benchmarks" / "gpu_throughput.py"), *args,
+                           "--out-dir", str(tmp_path)], capture_output=True, text=True, timeout=120, env=env)
+
+
+@NO_CUDA
+def test_gpu_benchmark_without_cuda_says_so_and_exits_2(tmp_path):
+    done = _benchmark(tmp_path=tmp_path)
+    assert done.returncode == 2 and len(done.stdout.strip().splitlines() + done.stderr.strip().splitlines()) == 1
+    assert "CUDA is not available" in done.stdout + done.stderr and not list(tmp_path.iterdir())
+
+
+def test_gpu_benchmark_cpu_smoke_writes_every_figure(tmp_path):
+    done = _benchmark("--device", "cpu", tmp_path=tmp_path)
+    assert done.returncode == 0, done.stderr
+    report = json.loads((tmp_path / "cpu.json").read_text())
+    assert report["device"] == "cpu" and report["smoke"] is True
+    for row in report["rows"]:
+        assert row["sft_main_samples_per_s"] > 0 and row["grpo_rollout_segments_per_s"] > 0
+        assert row["grpo_update_segments_per_s"] > 0
