@@ -140,10 +140,14 @@ def test_grpo_rollout_and_update_make_no_tensor_without_a_device(latent_sampling
     model = GRPO("WorldVLNPolicy", env, policy_kwargs={"preset": "tiny", "latent_sampling": latent_sampling},
                  n_steps=2, batch_size=8, n_epochs=1, seed=0, device="cpu")
     _, callback = model._setup_learn(10**6, None)
-    with DeviceAudit() as audit:
+    with DeviceAudit() as rollout:
         model.collect_rollouts(model.env, callback, model.rollout_buffer, model.n_steps)
+    with DeviceAudit() as update:
         model.train()
-    assert not audit.strays, f"tensors made without device=: {dict(audit.strays)}"
+    assert not rollout.strays and not update.strays, f"tensors made without device=: {rollout.strays + update.strays}"
+    # Per minibatch: the two of the policy's forward, the loss statistics, the loss and gradient norm.
+    n_batches = -(-int(model.rollout_buffer.valid.sum()) // model.batch_size)
+    assert sum(update.syncs.values()) <= 4 * n_batches, update.syncs
     batch = next(model.rollout_buffer.get(4))
     assert {t.device.type for t in (*batch.observations.values(), batch.actions, batch.advantages)} == {"cpu"}
 

@@ -588,8 +588,7 @@ class GRPO(DataParallelAlgorithm):
                 self.policy.optimizer.step()
                 if batch is None:
                     continue
-                batch_stats["loss"] = loss.item()
-                batch_stats["grad_norm"] = grad_norm.item()
+                batch_stats["loss"], batch_stats["grad_norm"] = th.stack([loss.detach(), grad_norm]).tolist()
                 for key, value in batch_stats.items():
                     stats[key].append(value)
         self._n_updates += self.n_epochs

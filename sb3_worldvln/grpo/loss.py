@@ -61,11 +61,13 @@ def grpo_loss(
     policy_loss = -surrogate.mean()
     kl_ref = k3_kl(log_prob, ref_log_prob).mean()
     loss = policy_loss + kl_coef * kl_ref
-    stats = {"policy_loss": policy_loss.item(), "kl_ref": kl_ref.item()}
+    terms = {"policy_loss": policy_loss, "kl_ref": kl_ref}
     if entropy is not None:
         loss = loss - ent_coef * entropy.mean()
-        stats["entropy"] = entropy.mean().item()
+        terms["entropy"] = entropy.mean()
     with th.no_grad():
-        stats["clip_fraction"] = ((ratio - 1.0).abs() > clip_range).float().mean().item()
-        stats["approx_kl"] = ((ratio - 1.0) - log_ratio).mean().item()
-    return loss, stats
+        terms["clip_fraction"] = ((ratio - 1.0).abs() > clip_range).float().mean()
+        terms["approx_kl"] = ((ratio - 1.0) - log_ratio).mean()
+        # One host copy for every statistic: on a GPU each .item() would wait for the device.
+        values = th.stack([t.float() for t in terms.values()]).tolist()
+    return loss, dict(zip(terms, values))
