@@ -97,7 +97,7 @@ def _obs(env) -> dict[str, torch.Tensor]:
 
 @pytest.mark.parametrize("tokenizer, overrides", [
     ("hashed", dict(latent_sampling=True, number_embedding=True, frame_stem_downsample=8)),
-    ("hashed", dict(action_head="gaussian")),
+    ("glove", dict(action_head="gaussian")),
     ("minilm", dict(direct_mapping=True)),
 ])
 def test_policy_paths_make_no_tensor_without_a_device(tokenizer, overrides):
