@@ -202,6 +202,31 @@ def test_stage1_main_step_makes_no_tensor_without_a_device(overrides):
     assert not audit.strays, f"tensors made without device=: {dict(audit.strays)}"
 
 
+def test_stage1_tokenizer_teacher_and_alignment_steps_make_no_tensor_without_a_device():
+    from sb3_worldvln.model.action_decoder import VideoActionTeacher, alignment_loss
+
+    policy, _ = _policy()
+    config, tokenizer = policy.config, policy.extractor.tokenizer
+    tokenizer.requires_grad_(True).train()
+    quantizer = tokenizer.quantizer
+    quantizer.usage_updates.fill_(quantizer.RESTART_EVERY - 1)  # this step looks for dead codes
+    teacher = VideoActionTeacher(config).to("cpu")
+    clips = torch.randint(0, 256, (2, config.segment_len + 1, config.height, config.width, 3), dtype=torch.uint8,
+                          device="cpu")
+    actions = torch.rand(2, config.segment_len, config.action_dim, device="cpu") * 2 - 1
+    with DeviceAudit() as audit:
+        tokenizer.losses(clips)["loss"].backward()
+        teacher.action_loss(teacher(clips), actions).backward()
+        tokenizer.eval()  # frozen after its phase, as stage 1 has it
+        with torch.no_grad():
+            latents = tokenizer.embed(tokenizer.encode(clips))
+        k_lat = latents.shape[1] - 1
+        tokens = policy.action_decoder.embed(latents[:, :1], latents[:, -k_lat:])
+        alignment_loss(tokens, teacher.embed(clips).detach()).backward()
+    assert int(quantizer.usage_updates) == quantizer.RESTART_EVERY
+    assert not audit.strays, f"tensors made without device=: {dict(audit.strays)}"
+
+
 # ------------------------------------------------------------------------------------------ devices
 def test_resolve_device_reads_cpu_and_auto_and_refuses_nonsense():
     assert resolve_device("cpu") == torch.device("cpu")
