@@ -250,6 +250,15 @@ def test_to_device_keeps_values_and_dtypes_on_the_cpu():
     assert obs["a"].dtype == torch.float32 and obs["b"].dtype == torch.int64
 
 
+def test_to_device_pins_and_does_not_block_for_cuda(monkeypatch):
+    calls = []
+    monkeypatch.setattr(torch.Tensor, "pin_memory", lambda self: calls.append("pin") or self)
+    monkeypatch.setattr(torch.Tensor, "to", lambda self, device, non_blocking=False: calls.append(
+        (torch.device(device).type, non_blocking)) or self)
+    out = obs_to_device({"frames": np.zeros((2, 3), np.uint8)}, "cuda")
+    assert calls == ["pin", ("cuda", True)] and out["frames"].dtype == torch.uint8
+
+
 @NO_CUDA
 @pytest.mark.parametrize("argv", [
     ["eval", "--model", "hover", "--suite", "uavflow", "--episodes", "1", "--device", "cuda"],
