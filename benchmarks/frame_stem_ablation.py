@@ -17,7 +17,7 @@ import argparse
 import torch
 from number_reading import model_label, write_report
 
-from sb3_worldvln.commands.eval import load_model, model_env_config
+from sb3_worldvln.checkpoints import load_model, model_env_config
 from sb3_worldvln.evaluation import SB3Policy, evaluate
 
 GREY = 128.0

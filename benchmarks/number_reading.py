@@ -28,7 +28,7 @@ import os
 
 import numpy as np
 
-from sb3_worldvln.commands.eval import load_model, model_env_config
+from sb3_worldvln.checkpoints import load_model, model_env_config
 from sb3_worldvln.envs.tasks import UAVFLOW_CLASSES, episode_category, num_episodes
 from sb3_worldvln.evaluation import SB3Policy, evaluate
 from sb3_worldvln.io import atomic_write_bytes, atomic_write_text

@@ -19,7 +19,7 @@ import argparse
 import json
 import os
 
-from sb3_worldvln.commands.eval import load_model, model_env_config
+from sb3_worldvln.checkpoints import load_model, model_env_config
 from sb3_worldvln.distributions import DETERMINISTIC_MODES
 from sb3_worldvln.evaluation import SB3Policy, evaluate, format_overview, format_table
 from sb3_worldvln.io import atomic_write_text

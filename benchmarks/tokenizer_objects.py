@@ -26,7 +26,7 @@ import numpy as np
 import torch
 from number_reading import model_label, write_report
 
-from sb3_worldvln.commands.eval import load_model
+from sb3_worldvln.checkpoints import load_model
 from sb3_worldvln.envs.config import EnvConfig
 from sb3_worldvln.envs.render import Renderer
 from sb3_worldvln.envs.scene import Scene

@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import os
 import zipfile
+from typing import Any
 
+from sb3_worldvln.envs.spaces import interface_fields
 from sb3_worldvln.errors import UsageError
 
 
@@ -35,3 +37,12 @@ def load_model(path: str, device: str = "cpu"):
         except Exception as err:  # noqa: BLE001 - any failure means "not this algorithm"; all are reported
             errors.append(f"{algo.__name__}.load: {type(err).__name__}: {err}")
     raise UsageError(f"--model {path!r} could not be loaded as GRPO or PPO: " + "; ".join(errors))
+
+
+def model_env_config(model) -> dict[str, Any]:
+    """Env config fields implied by a loaded model's spaces (:func:`~sb3_worldvln.envs.spaces.interface_fields`):
+    build the drone env from these so that the model sees its own frame size and instruction ids.
+
+    :raises ValueError: if the model was not trained on the simulator's spaces.
+    """
+    return interface_fields(model.observation_space, model.action_space)

@@ -92,7 +92,7 @@ def evaluate(policy: Policy, suite: str, split: str = "test", instructions: str 
     model_space = getattr(getattr(policy, "model", None), "observation_space", None)
     if model_space is not None and model_space != observation_space(config):
         raise ValueError(f"the model's observation space {model_space} is not the env's {observation_space(config)}; "
-                         "build the env from the model (sb3_worldvln.commands.eval.model_env_config)")
+                         "build the env from the model (sb3_worldvln.checkpoints.model_env_config)")
     n_envs = max(1, min(n_envs, len(ids)))
     from sb3_worldvln.envs.vec_env import AerialVLNVecEnv  # here: SB3's VecEnv imports torch
 

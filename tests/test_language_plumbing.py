@@ -6,8 +6,8 @@ import json
 import pytest
 from stable_baselines3 import PPO
 
+from sb3_worldvln.checkpoints import model_env_config
 from sb3_worldvln.cli import main
-from sb3_worldvln.commands.eval import model_env_config
 from sb3_worldvln.env_util import make_vec_env
 from sb3_worldvln.experiments.compare import CompareConfig
 from sb3_worldvln.policy import WorldVLNPolicy

@@ -46,11 +46,10 @@ import numpy as np
 
 from sb3_worldvln import episodes as loop
 from sb3_worldvln import evaluation as ev
-from sb3_worldvln.checkpoints import load_model
+from sb3_worldvln.checkpoints import load_model, model_env_config
 from sb3_worldvln.distributions import DETERMINISTIC_MODES
 from sb3_worldvln.envs import AERIAL_VLN_IDS, HIGHWAY_IDS
 from sb3_worldvln.envs.instructions import STYLES, InstructionGrammar
-from sb3_worldvln.envs.spaces import interface_fields
 from sb3_worldvln.io import atomic_write_text
 from sb3_worldvln.vocabulary import template_texts, warn_unknown_words
 
@@ -211,14 +210,6 @@ def parse_styles(values: Sequence[str]) -> list[str]:
 
 
 # ------------------------------------------------------------------------------------------ models
-
-
-def model_env_config(model) -> dict[str, Any]:
-    """Env config fields implied by a model's spaces (:func:`~sb3_worldvln.envs.spaces.interface_fields`).
-
-    :raises ValueError: if the model was not trained on the simulator's spaces.
-    """
-    return interface_fields(model.observation_space, model.action_space)
 
 
 def _env_config(args: argparse.Namespace, model) -> dict[str, Any]:

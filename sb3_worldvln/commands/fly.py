@@ -66,8 +66,7 @@ def _load(args: argparse.Namespace) -> tuple[object | None, dict[str, int]]:
         return None, {}
     import torch
 
-    from sb3_worldvln.checkpoints import load_model
-    from sb3_worldvln.commands.eval import model_env_config
+    from sb3_worldvln.checkpoints import load_model, model_env_config
 
     torch.set_num_threads(args.threads)
     model = load_model(args.model, device="cpu")
