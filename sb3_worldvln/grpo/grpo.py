@@ -24,6 +24,7 @@ from stable_baselines3.common.vec_env import VecEnv, VecNormalize, unwrap_vec_wr
 from sb3_worldvln.data_parallel import DataParallelAlgorithm
 from sb3_worldvln.distributed import all_reduce_gradients, all_reduce_values
 from sb3_worldvln.envs.instructions import check_training_source
+from sb3_worldvln.episodes import supports_exact_reset
 from sb3_worldvln.grpo.advantages import ADVANTAGE_MODES
 from sb3_worldvln.grpo.buffer import GroupRolloutBuffer, GroupRolloutSamples, TensorObs
 from sb3_worldvln.grpo.loss import grpo_loss
@@ -310,12 +311,7 @@ class GRPO(DataParallelAlgorithm):
         assert self.env is not None
         supported = self.exact_reset
         if supported is None:
-            supported = getattr(self.env.unwrapped, "supports_exact_reset", None)
-        if supported is None:
-            try:
-                supported = all(self.env.get_attr("supports_exact_reset"))
-            except (AttributeError, NotImplementedError):
-                supported = False
+            supported = supports_exact_reset(self.env)
         if not supported:
             warnings.warn(
                 "The env does not declare supports_exact_reset: GRPO groups fall back to a shared reset seed "
