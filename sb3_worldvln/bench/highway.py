@@ -20,7 +20,7 @@ import json
 import os
 import time
 from collections import defaultdict
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from typing import Any
 
@@ -28,6 +28,7 @@ import numpy as np
 import torch as th
 
 from sb3_worldvln.bench.common import print_table, write_json
+from sb3_worldvln.episodes import OraclePolicy, RandomPolicy, run_episodes
 from sb3_worldvln.io import atomic_write_text
 
 TASKS = ("worldvln/HighwayInstruct-v0", "worldvln/ParkingInstruct-v0")
@@ -130,57 +131,38 @@ def make_model(algo: str, env, config: HighwayBenchConfig, seed: int):
 
 
 # ---------------------------------------------------------------------------------- evaluation
-Actor = Callable[[dict[str, np.ndarray], dict[str, Any]], np.ndarray]
-
-
-def evaluate(task: str, act: Actor, config: HighwayBenchConfig) -> dict[str, Any]:
-    """Run ``act(obs, info) -> (K, 2) action`` on test episodes 0 .. ``eval_episodes`` - 1.
+def evaluate(task: str, policy, config: HighwayBenchConfig) -> dict[str, Any]:
+    """Run ``policy`` (an :func:`~sb3_worldvln.episodes.run_episodes` policy: ``act(obs, infos)``, or an
+    SB3 model, deterministic) on test episodes 0 .. ``eval_episodes`` - 1, one after another in one env.
 
     :return: ``sr`` (% of episodes with ``info["success"]``), ``classes`` {class_id: SR %},
         ``class_counts`` {class_id: episodes}, ``collision`` (% of episodes that crashed) and
         ``segments`` (segments run).
     """
-    env = _make_env(task, config.height, config.width)
-    outcomes: dict[str, list[float]] = defaultdict(list)
-    collisions, segments = [], 0
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    venv = DummyVecEnv([lambda: _make_env(task, config.height, config.width)])
     try:
-        for episode_id in range(config.eval_episodes):
-            obs, info = env.reset(options={"episode_id": episode_id, "split": EVAL_SPLIT})
-            done = False
-            while not done:
-                obs, _, terminated, truncated, info = env.step(act(obs, info))
-                segments += 1
-                done = terminated or truncated
-            outcomes[info["class_id"]].append(float(info["success"]))
-            collisions.append(info["metrics"]["collision"])
+        records = run_episodes(policy, venv, [{"episode_id": i, "split": EVAL_SPLIT}
+                                              for i in range(config.eval_episodes)],
+                               extras=lambda info: {"collision": info["metrics"]["collision"]})
     finally:
-        env.close()
-    every = [s for values in outcomes.values() for s in values]
+        venv.close()
+    outcomes: dict[str, list[float]] = defaultdict(list)
+    for record in records:
+        outcomes[record["class_id"]].append(float(record["success"]))
     return {
-        "sr": 100.0 * float(np.mean(every)),
+        "sr": 100.0 * float(np.mean([r["success"] for r in records])),
         "classes": {c: 100.0 * float(np.mean(v)) for c, v in _ordered(outcomes).items()},
         "class_counts": {c: len(v) for c, v in _ordered(outcomes).items()},
-        "collision": 100.0 * float(np.mean(collisions)),
-        "segments": segments,
+        "collision": 100.0 * float(np.mean([r["collision"] for r in records])),
+        "segments": sum(r["length"] for r in records),
     }
 
 
 def _ordered(by_class: dict[str, Any]) -> dict[str, Any]:
     rank = {c: i for i, c in enumerate(CLASS_ORDER)}
     return {c: by_class[c] for c in sorted(by_class, key=lambda c: (rank.get(c, len(rank)), c))}
-
-
-def _model_actor(model) -> Actor:
-    return lambda obs, info: np.asarray(model.predict(obs, deterministic=True)[0], np.float32)
-
-
-def _random_actor(seed: int) -> Actor:
-    rng = np.random.default_rng(seed)
-    return lambda obs, info: rng.uniform(-1.0, 1.0, info["expert_action"].shape).astype(np.float32)
-
-
-def _expert_actor(obs, info) -> np.ndarray:
-    return info["expert_action"]
 
 
 # ----------------------------------------------------------------------------------------- runs
@@ -203,15 +185,15 @@ def run_one(task: str, algo: str, seed: int, config: HighwayBenchConfig) -> dict
             timesteps = int(model.num_timesteps)
         finally:
             env.close()
-        actor = _model_actor(model)
+        policy: Any = model
     elif algo == "random":
-        actor = _random_actor(seed)
+        policy = RandomPolicy(seed)
     elif algo == "expert":
-        actor = _expert_actor
+        policy = OraclePolicy()
     else:
         raise ValueError(f"algo={algo!r} is not valid; choose one of {LEARNERS + REFERENCES}")
     train_s = time.perf_counter() - start
-    result = evaluate(task, actor, config)
+    result = evaluate(task, policy, config)
     wall_s = time.perf_counter() - start
     return {"task": task, "algo": algo, "seed": seed, "timesteps": timesteps, **result,
             "train_s": train_s, "eval_s": wall_s - train_s, "wall_s": wall_s, "config": asdict(config)}
