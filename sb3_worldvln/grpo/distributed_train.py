@@ -44,6 +44,8 @@ class DistributedTrainConfig:
     :param env_kwargs: extra env constructor arguments (``height``, ``width``, ``max_segments`` ...).
     :param preset: WorldVLN model preset (``tiny``, ``small``, ``base``).
     :param n_envs: sub-envs per rank (GRPO: a multiple of ``group_size``).
+    :param ray_actors: run each rank's sub-envs in this many Ray actors (``make_vec_env(...,
+        vec_env_cls="ray")``, ``n_envs / ray_actors`` sub-envs each, whole GRPO groups); 0: in-process.
     :param group_size: GRPO's G (ignored by PPO).
     :param n_steps: GRPO's segment slots per round / PPO's segments per sub-env per rollout.
     :param batch_size: minibatch size per rank, in segments.
@@ -65,6 +67,7 @@ class DistributedTrainConfig:
     env_kwargs: dict[str, Any] = field(default_factory=dict)
     preset: str = "small"
     n_envs: int = 16
+    ray_actors: int = 0
     group_size: int = 4
     n_steps: int = 20
     batch_size: int = 64
@@ -90,6 +93,8 @@ class DistributedTrainConfig:
             raise ValueError(f"checkpoint_every={self.checkpoint_every!r} must be >= 0 (0: no checkpoints)")
         if self.algo == "grpo" and self.n_envs % self.group_size:
             raise ValueError(f"n_envs={self.n_envs} must be a multiple of group_size={self.group_size} for GRPO")
+        if self.ray_actors < 0 or (self.ray_actors and self.n_envs % self.ray_actors):
+            raise ValueError(f"ray_actors={self.ray_actors!r} must be 0 (no Ray) or divide n_envs={self.n_envs}")
 
     @classmethod
     def from_yaml(cls, path: str | pathlib.Path, **overrides: Any) -> DistributedTrainConfig:
@@ -108,7 +113,11 @@ def build_model(config: DistributedTrainConfig, ctx: DistContext) -> OnPolicyAlg
     from sb3_worldvln.grpo.grpo import GRPO
     from sb3_worldvln.policy import WorldVLNPolicy
 
-    env = make_vec_env(config.env_id, n_envs=config.n_envs, env_kwargs=config.env_kwargs)
+    ray = {}
+    if config.ray_actors:  # GRPO's groups stay whole inside one actor
+        ray = dict(vec_env_cls="ray", n_actors=config.ray_actors,
+                   ray_kwargs={"group_size": config.group_size} if config.algo == "grpo" else {})
+    env = make_vec_env(config.env_id, n_envs=config.n_envs, env_kwargs=config.env_kwargs, **ray)
     tensorboard_log = str(pathlib.Path(config.save_path) / "tensorboard") if config.tensorboard else None
     common = dict(
         n_steps=config.n_steps, batch_size=config.batch_size, n_epochs=config.n_epochs,

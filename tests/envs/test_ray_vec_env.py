@@ -15,6 +15,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 
 ray = pytest.importorskip("ray")
 
+from sb3_worldvln.env_util import make_vec_env  # noqa: E402
 from sb3_worldvln.envs.ray_vec_env import RayVecEnv, RayWorkerError  # noqa: E402
 from sb3_worldvln.envs.vec_env import AerialVLNVecEnv  # noqa: E402
 from sb3_worldvln.grpo import GRPO  # noqa: E402
@@ -137,6 +138,23 @@ def test_grpo_groups_share_one_episode_inside_one_actor_and_learn(venv, tmp_path
     assert (first == first[:, :1]).all() and not (first[0, 0] == first[1, 0]).all()
     assert buf.has_expert[buf.valid].all() and buf.has_distance[buf.valid].all()
     assert np.isfinite(buf.advantages).all()
+
+
+def test_make_vec_env_ray_splits_n_envs_into_actors_and_matches_the_batched_env():
+    env = make_vec_env("worldvln/UAVFlow-v0", n_envs=4, seed=7, vec_env_cls="ray", n_actors=2, env_kwargs=SMALL,
+                       ray_kwargs=dict(group_size=2, **{**QUARTER, "timeout_s": 30.0}))
+    local = make_vec_env("worldvln/UAVFlow-v0", n_envs=4, seed=7, env_kwargs=SMALL)
+    try:
+        assert isinstance(env, RayVecEnv) and env.actor_slices == [slice(0, 2), slice(2, 4)]
+        assert env.timeout_s == 30.0  # ray_kwargs reach RayVecEnv
+        obs_r, obs_l = env.reset(), local.reset()
+        for k in obs_l:
+            np.testing.assert_array_equal(obs_r[k], obs_l[k], err_msg=k)
+        actions = np.stack([info["expert_action"] for info in local.reset_infos])
+        _assert_same_step(env.step(actions), local.step(actions))
+    finally:
+        env.close()
+        local.close()
 
 
 def test_whole_groups_per_actor_are_required():

@@ -118,3 +118,7 @@ def test_make_vec_env_kinds():
         sb3_worldvln.make_vec_env("worldvln/UAVFlow-v0", vec_env_cls="threads")
     with pytest.raises(ValueError, match="unknown env id"):
         sb3_worldvln.make_vec_env("worldvln/Mars-v0")
+    with pytest.raises(ValueError, match=r"n_actors=3 must be an integer >= 1 that divides n_envs=4"):
+        sb3_worldvln.make_vec_env("worldvln/UAVFlow-v0", n_envs=4, vec_env_cls="ray", n_actors=3)
+    with pytest.raises(ValueError, match="n_actors=2 and ray_kwargs=None need vec_env_cls='ray', not 'batched'"):
+        sb3_worldvln.make_vec_env("worldvln/UAVFlow-v0", n_envs=4, n_actors=2)

@@ -223,6 +223,30 @@ def test_config_from_yaml_and_flags(tmp_path):
         _cli_config("--n-envs", "6")
     with pytest.raises(UsageError, match="is not a yaml mapping"):
         _cli_config("--env-kwargs", "64")
+    with pytest.raises(UsageError, match=r"ray_actors=3 must be 0 \(no Ray\) or divide n_envs=16"):
+        _cli_config("--ray-actors", "3")
+
+
+class _Built(Exception):
+    pass
+
+
+def test_ray_actors_build_the_envs_in_ray_actors_with_whole_groups(monkeypatch):
+    """``--ray-actors N``: make_vec_env(vec_env_cls="ray", n_actors=N), GRPO's group size checked per actor."""
+    from sb3_worldvln.grpo.distributed_train import build_model
+
+    def fake_make_vec_env(env_id, **kwargs):
+        raise _Built(kwargs)
+
+    monkeypatch.setattr("sb3_worldvln.env_util.make_vec_env", fake_make_vec_env)
+    for algo, ray_kwargs in (("grpo", {"group_size": 4}), ("ppo", {})):
+        with pytest.raises(_Built) as built:
+            build_model(_cli_config("--ray-actors", "2", "--algo", algo), DistContext())
+        assert built.value.args[0] == dict(n_envs=16, env_kwargs={}, vec_env_cls="ray", n_actors=2,
+                                           ray_kwargs=ray_kwargs)
+    with pytest.raises(_Built) as built:
+        build_model(_cli_config(), DistContext())
+    assert built.value.args[0] == dict(n_envs=16, env_kwargs={})  # no Ray by default
 
 
 def test_cli_errors_are_one_line_with_exit_2(tmp_path, capsys):
