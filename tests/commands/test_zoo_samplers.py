@@ -13,7 +13,7 @@ from stable_baselines3 import PPO  # noqa: E402
 
 from sb3_worldvln.commands import zoo  # noqa: E402
 
-CONFIGS = Path(__file__).resolve().parent.parent / "zoo_configs"
+CONFIGS = Path(__file__).resolve().parents[2] / "zoo_configs"
 
 
 def _trial(n_steps: int, batch_size_pow: int = 7) -> optuna.trial.FixedTrial:

@@ -9,7 +9,7 @@ import pytest
 
 from sb3_worldvln.cli import main
 
-EXAMPLE = pathlib.Path(__file__).resolve().parents[1] / "docs" / "examples" / "custom_env.py"
+EXAMPLE = pathlib.Path(__file__).resolve().parents[2] / "docs" / "examples" / "custom_env.py"
 USER_ID = "tests/ColourGoal-v0"
 # The tiny preset's smallest highway env: 32x32 frames, 1 + 4 context frames, K = 4.
 HIGHWAY = dict(height=32, width=32, context_frames=4, segment_len=4, max_segments=2)

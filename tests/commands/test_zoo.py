@@ -18,7 +18,7 @@ from sb3_worldvln.cli import main  # noqa: E402
 from sb3_worldvln.commands import zoo  # noqa: E402
 from sb3_worldvln.grpo import GRPO  # noqa: E402
 
-CONFIGS = Path(__file__).resolve().parent.parent / "zoo_configs"
+CONFIGS = Path(__file__).resolve().parents[2] / "zoo_configs"
 ENV_IDS = ("worldvln/UAVFlow-v0", "worldvln/IndoorUAV-v0", "worldvln/HighwayInstruct-v0", "worldvln/ParkingInstruct-v0")
 # The tiny preset's smallest env and a run of a few segments.
 ENV_ARGS = ["-n", "16", "--seed", "0", "--num-threads", "1",
