@@ -1,7 +1,8 @@
 """``device=`` end to end, checked on the CPU: no forward, rollout or update path of the package makes a
 tensor without naming its device (on a GPU it would land on the CPU and fail, or copy, at its first use
 beside CUDA tensors); a policy's forward syncs the host at most where it must; a ``--device cuda`` on a
-machine without CUDA is a one-line error with exit code 2; and the GPU benchmark's CPU smoke run.
+machine without CUDA is a one-line error with exit code 2 (the GPU benchmark's own tests are in
+tests/bench/test_gpu_bench.py).
 
 :class:`DeviceAudit` is a ``TorchFunctionMode``: it sees every torch call, and records each tensor
 factory called from the package without ``device=`` and each host sync, by op and file:line.
@@ -9,12 +10,9 @@ factory called from the package without ``device=`` and each host sync, by op an
 
 from __future__ import annotations
 
-import json
 import os
-import subprocess
 import sys
 from collections import Counter
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -31,7 +29,6 @@ vec_env = pytest.importorskip("sb3_worldvln.envs.vec_env")
 pytestmark = pytest.mark.usefixtures("one_thread")
 
 PACKAGE = os.path.dirname(os.path.abspath(sb3_worldvln.__file__))
-ROOT = Path(__file__).parents[1]
 # 32x32 frames, 1 + 4 frames of context, K = 4: the smallest shapes the tiny preset accepts.
 ENV = dict(height=32, width=32, context_frames=4, segment_len=4, max_segments=2)
 NO_CUDA = pytest.mark.skipif(torch.cuda.is_available(), reason="checks the message of a machine without CUDA")
@@ -270,27 +267,3 @@ def test_cli_cuda_without_cuda_is_one_line_and_exit_2(argv, capsys):
     out = capsys.readouterr()
     lines = (out.out + out.err).strip().splitlines()
     assert len(lines) == 1 and "CUDA is not available on this machine" in lines[0], lines
-
-
-# ------------------------------------------------------------------------------------ the benchmark
-def _benchmark(*args: str, tmp_path: Path) -> subprocess.CompletedProcess:
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    return subprocess.run([sys.executable, str(ROOT / "benchmarks" / "gpu_throughput.py"), *args,
-                           "--out-dir", str(tmp_path)], capture_output=True, text=True, timeout=120, env=env)
-
-
-@NO_CUDA
-def test_gpu_benchmark_without_cuda_says_so_and_exits_2(tmp_path):
-    done = _benchmark(tmp_path=tmp_path)
-    assert done.returncode == 2 and len(done.stdout.strip().splitlines() + done.stderr.strip().splitlines()) == 1
-    assert "CUDA is not available" in done.stdout + done.stderr and not list(tmp_path.iterdir())
-
-
-def test_gpu_benchmark_cpu_smoke_writes_every_figure(tmp_path):
-    done = _benchmark("--device", "cpu", tmp_path=tmp_path)
-    assert done.returncode == 0, done.stderr
-    report = json.loads((tmp_path / "cpu.json").read_text())
-    assert report["device"] == "cpu" and report["smoke"] is True
-    for row in report["rows"]:
-        assert row["sft_main_samples_per_s"] > 0 and row["grpo_rollout_segments_per_s"] > 0
-        assert row["grpo_update_segments_per_s"] > 0

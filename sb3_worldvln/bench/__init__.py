@@ -14,6 +14,10 @@ BENCHMARKS: dict[str, tuple[str, str]] = {
     "policy": ("sb3_worldvln.bench.policy", "WorldVLN policy ms per decision segment, segments/s by preset, batch"),
     "grpo": ("sb3_worldvln.bench.grpo", "GRPO vs PPO throughput; advantage-mode x KL ablation"),
     "highway": ("sb3_worldvln.bench.highway", "GRPO + WorldVLN vs PPO on the highway-env tasks, SR per instruction"),
+    "mavlink": ("sb3_worldvln.bench.mavlink", "MAVLink reaction times on loopback: reset, link loss, e-stop, fence"),
+    "ray": ("sb3_worldvln.bench.ray_rollout", "GRPO rollout segments/s in-process vs RayVecEnv actors (ray extra)"),
+    "ddp": ("sb3_worldvln.bench.ddp", "GRPO updates at world sizes 1 and 2, and the all-reduce scaling model"),
+    "gpu": ("sb3_worldvln.bench.gpu", "small/base stage-1 samples/s and GRPO segments/s on a CUDA GPU"),
 }
 
 
@@ -22,7 +26,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     for name, (module_name, help_text) in BENCHMARKS.items():
         p = sub.add_parser(name, help=help_text, description=help_text)
         p.set_defaults(_bench_module=module_name)
-        p.add_argument("--json", metavar="FILE", help="write the records as a JSON list to FILE")
+        p.add_argument("--json", metavar="FILE", help="write the results as JSON to FILE")
         importlib.import_module(module_name).add_arguments(p)
 
 

@@ -49,11 +49,12 @@ def print_table(records: Sequence[dict], columns: Sequence[str]) -> None:
         print("  ".join(v.rjust(w) for v, w in zip(row, widths)))
 
 
-def write_json(path: str | None, records: Sequence[dict]) -> None:
-    """Write ``records`` atomically (a crash never leaves a half-written file)."""
+def write_json(path: str | None, records: Sequence[dict] | dict) -> None:
+    """Write ``records`` (a list of records, or one report dict) atomically: a crash never leaves a
+    half-written file. No path: nothing is written."""
     if not path:
         return
-    atomic_write_text(path, json.dumps(list(records), indent=2))
+    atomic_write_text(path, json.dumps(records if isinstance(records, dict) else list(records), indent=2))
     print(f"wrote {path}")
 
 

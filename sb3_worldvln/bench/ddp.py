@@ -1,7 +1,8 @@
-"""GRPO updates at world sizes 1 and 2 (torch.distributed, gloo, one thread per rank), side by side in
-one run, and the all-reduce scaling model of docs/scaling.md from the measured step times::
+"""``sb3-worldvln bench ddp``: GRPO updates at world sizes 1 and 2 (torch.distributed, gloo, one thread per
+rank), side by side in one run, and the all-reduce scaling model of docs/scaling.md from the measured step
+times::
 
-    OMP_NUM_THREADS=1 python benchmarks/ddp_grpo.py --presets tiny,small \\
+    OMP_NUM_THREADS=1 sb3-worldvln bench ddp --presets tiny,small \\
         --json benchmarks/results/ddp_grpo/cpu_2core.json
 
 For each preset and world size, every rank (a spawned process with torchrun's variables on loopback)
@@ -23,11 +24,12 @@ import socket
 import time
 from typing import Any
 
-import torch as th
-import torch.multiprocessing as mp
-
 from sb3_worldvln.bench.common import positive_int, print_table, write_json
-from sb3_worldvln.model.config import PRESETS
+from sb3_worldvln.errors import UsageError
+
+# The options of this benchmark, recorded as the report's setup (the parent's own entries are not).
+SETUP = ("presets", "n_envs", "group_size", "n_steps", "n_epochs", "updates", "reps", "height", "width", "workers",
+         "gbit", "seed")
 
 
 def _free_port() -> int:
@@ -47,6 +49,8 @@ def _grpo(args: argparse.Namespace, preset: str, seed: int):
 
 
 def _worker(rank: int, world_size: int, port: int, args: argparse.Namespace, preset: str, queue) -> None:
+    import torch as th
+
     os.environ.update(RANK=str(rank), WORLD_SIZE=str(world_size), LOCAL_RANK=str(rank),
                       MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port))
     th.set_num_threads(1)
@@ -77,6 +81,8 @@ def _worker(rank: int, world_size: int, port: int, args: argparse.Namespace, pre
 
 def measure(args: argparse.Namespace, preset: str, world_size: int) -> dict[str, Any]:
     """One world size: rank 0's optimizer steps per second and the whole run's trained segments per second."""
+    import torch.multiprocessing as mp
+
     context = mp.get_context("spawn")
     queue = context.SimpleQueue()
     mp.start_processes(_worker, args=(world_size, _free_port(), args, preset, queue), nprocs=world_size,
@@ -110,8 +116,7 @@ def scaling_model(parameters: int, step_ms: float | None, workers: list[int], gb
     return record
 
 
-def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--presets", default="tiny,small", help="presets to time (all are counted)")
     parser.add_argument("--n-envs", type=positive_int, default=8, help="sub-envs per rank")
     parser.add_argument("--group-size", type=positive_int, default=4)
@@ -124,12 +129,19 @@ def main() -> int:
     parser.add_argument("--workers", default="8,64", help="worker counts of the scaling model")
     parser.add_argument("--gbit", type=float, default=10.0, help="link bandwidth of the model, Gbit/s")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--json", default=None)
-    args = parser.parse_args()
+
+
+def run(args: argparse.Namespace) -> int:
+    import torch as th
+
+    from sb3_worldvln.model.config import PRESETS
+
     timed = [p for p in args.presets.split(",") if p]
     unknown = sorted(set(timed) - set(PRESETS))
     if unknown:
-        parser.error(f"--presets {unknown} are not presets; valid: {sorted(PRESETS)}")
+        raise UsageError(f"--presets {unknown} are not presets; valid: {sorted(PRESETS)}")
+    if not all(n.strip().isdigit() and int(n) >= 1 for n in args.workers.split(",")):
+        raise UsageError(f"--workers {args.workers!r} is not comma-separated integers >= 1 (e.g. 8,64)")
     workers = [int(n) for n in args.workers.split(",")]
 
     load_before = os.getloadavg()  # the machine is shared: the load says how contended the cores were
@@ -142,14 +154,10 @@ def main() -> int:
                                                  args.gbit)} for preset in PRESETS]
     print_table(model, ["preset", "trainable_parameters", "allreduce_bytes",
                         *(f"{k}_{n}" for n in workers for k in ("ring_allreduce_ms", "efficiency"))])
-    setup = {k: v for k, v in vars(args).items() if k != "json"}
+    setup = {k: getattr(args, k) for k in SETUP}
     write_json(args.json, [{"setup": {**setup, "cpu": platform.processor() or platform.machine(),
                                       "cores": os.cpu_count(), "torch": th.__version__,
                                       "load_average_1_5_15_before": load_before,
                                       "load_average_1_5_15_after": load_after}},
                            *measured, *model])
     return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

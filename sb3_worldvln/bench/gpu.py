@@ -1,9 +1,11 @@
-"""GPU throughput of the ``small`` and ``base`` presets: stage-1 main-phase samples/s and GRPO segments/s.
+"""``sb3-worldvln bench gpu``: GPU throughput of the ``small`` and ``base`` presets, stage-1 main-phase
+samples/s and GRPO segments/s.
 
-One command on a machine with a CUDA GPU measures both presets and writes
-``benchmarks/results/gpu/<card>.json``, the card named by ``torch.cuda.get_device_name``::
+One command on a machine with a CUDA GPU, run from the repository's root, measures both presets and
+writes ``benchmarks/results/gpu/<card>.json`` (``--out-dir``; ``--json FILE`` writes FILE instead), the
+card named by ``torch.cuda.get_device_name``::
 
-    python benchmarks/gpu_throughput.py
+    sb3-worldvln bench gpu
 
 * Stage 1, main phase: ``MainObjective`` (L_wm + L_act, what ``sb3-worldvln sft`` optimises after the
   tokenizer) on batches of ``SFTConfig().batch_size`` samples of the env's shapes, random frames tokenized
@@ -21,27 +23,25 @@ CUDA timings end with ``torch.cuda.synchronize()``. Without CUDA it prints one l
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import re
-import sys
 import time
+from typing import TYPE_CHECKING
 
 import numpy as np
-import torch
 
-from sb3_worldvln.bench.common import best_rate, print_table
-from sb3_worldvln.devices import resolve_device, to_device
-from sb3_worldvln.envs.vec_env import AerialVLNVecEnv
+from sb3_worldvln.bench.common import best_rate, positive_int, print_table, write_json
 from sb3_worldvln.errors import UsageError
-from sb3_worldvln.grpo import GRPO
-from sb3_worldvln.io import atomic_write_text
-from sb3_worldvln.policy import WorldVLNPolicy
-from sb3_worldvln.sft import SFTConfig
-from sb3_worldvln.sft.losses import MainBatch, MainObjective
 
-RESULTS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results", "gpu")
+if TYPE_CHECKING:  # torch and the package's models load when the benchmark runs, not for --help
+    import torch
+
+    from sb3_worldvln.envs.vec_env import AerialVLNVecEnv
+    from sb3_worldvln.policy import WorldVLNPolicy
+    from sb3_worldvln.sft.losses import MainBatch
+
+RESULTS = os.path.join("benchmarks", "results", "gpu")
 # The smoke run: the smallest shapes the tiny preset accepts, a few steps of everything.
 SMOKE = dict(presets=["tiny"], env_config=dict(height=32, width=32, context_frames=4, segment_len=4, max_segments=2),
              sft_batch=2, sft_steps=2, n_envs=4, grpo=dict(n_steps=2, batch_size=8, n_epochs=1))
@@ -49,6 +49,8 @@ SMOKE = dict(presets=["tiny"], env_config=dict(height=32, width=32, context_fram
 
 def synchronize(device: torch.device) -> None:
     """Wait for the device's queued kernels (CUDA runs them asynchronously), so a timing covers them."""
+    import torch
+
     if device.type == "cuda":
         torch.cuda.synchronize(device)
 
@@ -68,6 +70,11 @@ def host_batch(policy: WorldVLNPolicy, batch: int, rng: np.random.Generator) -> 
 
 def main_batch(policy: WorldVLNPolicy, host: dict[str, np.ndarray], device: torch.device) -> MainBatch:
     """``host`` on ``device`` as the main phase reads it: the clips' tokens from the frozen tokenizer."""
+    import torch
+
+    from sb3_worldvln.devices import to_device
+    from sb3_worldvln.sft.losses import MainBatch
+
     config = policy.config
     frames = to_device(host["frames"], device)
     with torch.no_grad():
@@ -80,6 +87,12 @@ def main_batch(policy: WorldVLNPolicy, host: dict[str, np.ndarray], device: torc
 
 def sft_samples_per_s(preset: str, env: AerialVLNVecEnv, device: torch.device, batch: int, steps: int) -> dict:
     """Main-phase samples/s of ``preset``: ``steps`` timed steps after two warm-up steps."""
+    import torch
+
+    from sb3_worldvln.policy import WorldVLNPolicy
+    from sb3_worldvln.sft import SFTConfig
+    from sb3_worldvln.sft.losses import MainObjective
+
     torch.manual_seed(0)
     policy = WorldVLNPolicy(env.observation_space, env.action_space, lambda _: 1e-4, preset=preset).to(device)
     config = SFTConfig(preset=preset)
@@ -110,6 +123,9 @@ def sft_samples_per_s(preset: str, env: AerialVLNVecEnv, device: torch.device, b
 
 def grpo_segments_per_s(preset: str, env: AerialVLNVecEnv, device: torch.device, kwargs: dict) -> dict:
     """GRPO rollout segments/s and update segments/s (and optimizer steps/s) of ``preset``."""
+    from sb3_worldvln.grpo import GRPO
+    from sb3_worldvln.policy import WorldVLNPolicy
+
     model = GRPO(WorldVLNPolicy, env, seed=0, device=device, policy_kwargs={"preset": preset}, **kwargs)
     steps = []  # optimizer steps of each update
     model.policy.optimizer.register_step_post_hook(lambda *_: steps.__setitem__(-1, steps[-1] + 1))
@@ -136,6 +152,8 @@ def grpo_segments_per_s(preset: str, env: AerialVLNVecEnv, device: torch.device,
 
 
 def card_name(device: torch.device) -> str:
+    import torch
+
     return torch.cuda.get_device_name(device) if device.type == "cuda" else "cpu"
 
 
@@ -144,43 +162,48 @@ def result_path(out_dir: str, card: str) -> str:
     return os.path.join(out_dir, re.sub(r"[^a-z0-9]+", "-", card.lower()).strip("-") + ".json")
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--device", default="cuda", help="cuda or cuda:N (default: cuda); cpu: a smoke run")
     parser.add_argument("--presets", nargs="+", default=None, help="default: small base (smoke: tiny)")
-    parser.add_argument("--sft-steps", type=int, default=20,
+    parser.add_argument("--sft-steps", type=positive_int, default=20,
                         help="timed main-phase steps per preset (GPU run; the smoke times 2)")
-    parser.add_argument("--n-envs", type=int, default=16,
+    parser.add_argument("--n-envs", type=positive_int, default=16,
                         help="GRPO simulator sub-envs of the GPU run (default: 16; the smoke: 4)")
-    parser.add_argument("--out-dir", default=RESULTS, help="where <card>.json goes (default: benchmarks/results/gpu)")
-    args = parser.parse_args(argv)
+    parser.add_argument("--out-dir", default=RESULTS,
+                        help="where <card>.json goes without --json (default: benchmarks/results/gpu)")
+
+
+def run(args: argparse.Namespace) -> int:
+    import torch
+
+    from sb3_worldvln.devices import resolve_device
+    from sb3_worldvln.envs.vec_env import AerialVLNVecEnv
+    from sb3_worldvln.model.config import PRESETS
+    from sb3_worldvln.sft import SFTConfig
+
+    unknown = sorted(set(args.presets or ()) - set(PRESETS))
+    if unknown:
+        raise UsageError(f"--presets {unknown} are not presets; valid: {sorted(PRESETS)}")
     try:
         device = resolve_device(args.device)
     except UsageError as err:
-        print(f"gpu_throughput.py: error: {err}; nothing was measured", file=sys.stderr)
-        return 2
+        raise UsageError(f"{err}; nothing was measured") from None
     smoke = device.type == "cpu"
-    run = SMOKE if smoke else dict(presets=["small", "base"], env_config={}, sft_batch=SFTConfig().batch_size,
-                                   sft_steps=args.sft_steps, n_envs=args.n_envs, grpo={})
-    env_config = run["env_config"]
+    plan = SMOKE if smoke else dict(presets=["small", "base"], env_config={}, sft_batch=SFTConfig().batch_size,
+                                    sft_steps=args.sft_steps, n_envs=args.n_envs, grpo={})
+    env_config = plan["env_config"]
     rows = []
-    for preset in args.presets or run["presets"]:
+    for preset in args.presets or plan["presets"]:
         row = {"preset": preset}
-        row.update(sft_samples_per_s(preset, AerialVLNVecEnv(1, **env_config), device, run["sft_batch"],
-                                     run["sft_steps"]))
-        row.update(grpo_segments_per_s(preset, AerialVLNVecEnv(run["n_envs"], **env_config), device, run["grpo"]))
+        row.update(sft_samples_per_s(preset, AerialVLNVecEnv(1, **env_config), device, plan["sft_batch"],
+                                     plan["sft_steps"]))
+        row.update(grpo_segments_per_s(preset, AerialVLNVecEnv(plan["n_envs"], **env_config), device, plan["grpo"]))
         rows.append(row)
         print_table([row], ["preset", "params", "sft_main_samples_per_s", "grpo_rollout_segments_per_s",
                             "grpo_update_segments_per_s", "grpo_optimizer_steps_per_s"])
     card = card_name(device)
-    report = {"card": card, "device": str(device), "smoke": smoke, "torch": torch.__version__,
-              "cuda": torch.version.cuda, "cpu": platform.processor() or platform.machine(),
-              "env_config": env_config or "the env's defaults", "rows": rows}
-    path = result_path(args.out_dir, card)
-    atomic_write_text(path, json.dumps(report, indent=1) + "\n")
-    print(f"wrote {path}")
+    write_json(args.json or result_path(args.out_dir, card),
+               {"card": card, "device": str(device), "smoke": smoke, "torch": torch.__version__,
+                "cuda": torch.version.cuda, "cpu": platform.processor() or platform.machine(),
+                "env_config": env_config or "the env's defaults", "rows": rows})
     return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

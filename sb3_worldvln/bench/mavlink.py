@@ -1,4 +1,5 @@
-"""Reaction times of the MAVLink stack on loopback against the documented-behaviour simulated vehicle.
+"""``sb3-worldvln bench mavlink``: reaction times of the MAVLink stack on loopback against the
+documented-behaviour simulated vehicle.
 
 Measured (monotonic clock), each over ``--trials`` fresh vehicles:
 
@@ -10,27 +11,21 @@ Measured (monotonic clock), each over ``--trials`` fresh vehicles:
 * ``fence``: the worst geofence margin over ``--segments`` adversarial segments flown in simulated time
   with the vehicle's inertia (:mod:`sb3_worldvln.envs.mavlink.offline`).
 
-Prints a table and writes JSON::
+Prints a table and, with ``--json``, writes one report (a JSON object, not a list of records)::
 
-    python benchmarks/mavlink_reaction.py --trials 5 --json benchmarks/results/mavlink_reaction.json
+    sb3-worldvln bench mavlink --trials 5 --json benchmarks/results/mavlink_reaction.json
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import platform
 import sys
 import time
 
 import numpy as np
 
-from sb3_worldvln.envs.mavlink.link import CommandError, LinkConfig, MAVLinkLink
-from sb3_worldvln.envs.mavlink.offline import fly_offline
-from sb3_worldvln.envs.mavlink.safety import Geofence, SafetyConfig
-from sb3_worldvln.envs.mavlink.supervisor import SafetySupervisor
-from sb3_worldvln.envs.mavlink.vec_env import MAVLinkEnvConfig, MAVLinkVecEnv
-from sb3_worldvln.envs.mavlink.vehicle_sim import SimVehicle, SimVehicleConfig
+from sb3_worldvln.bench.common import positive_int, print_table, write_json
 
 
 class _BlankCamera:
@@ -40,7 +35,18 @@ class _BlankCamera:
         return np.zeros((32, 32, 3), np.uint8), time.monotonic()
 
 
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--trials", type=positive_int, default=5, help="fresh vehicles per case (%(default)s)")
+    parser.add_argument("--segments", type=positive_int, default=1000,
+                        help="adversarial segments for the fence margin (%(default)s)")
+
+
 def _reset_trial() -> dict:
+    from sb3_worldvln.envs.mavlink.link import CommandError
+    from sb3_worldvln.envs.mavlink.safety import SafetyConfig
+    from sb3_worldvln.envs.mavlink.vec_env import MAVLinkEnvConfig, MAVLinkVecEnv
+    from sb3_worldvln.envs.mavlink.vehicle_sim import SimVehicle, SimVehicleConfig
+
     sim = SimVehicle(SimVehicleConfig()).start()
     cfg = MAVLinkEnvConfig(connect=[f"udpout://127.0.0.1:{sim.port}"], height=32, width=32, segment_len=4,
                            context_frames=3, log_dir=None, safety=SafetyConfig(allow_arming=True))
@@ -64,6 +70,11 @@ def _reset_trial() -> dict:
 
 
 def _fault_trial(fault: str) -> dict:
+    from sb3_worldvln.envs.mavlink.link import LinkConfig, MAVLinkLink
+    from sb3_worldvln.envs.mavlink.safety import SafetyConfig
+    from sb3_worldvln.envs.mavlink.supervisor import SafetySupervisor
+    from sb3_worldvln.envs.mavlink.vehicle_sim import SimVehicle, SimVehicleConfig
+
     sim = SimVehicle(SimVehicleConfig(max_speed_m_s=6, max_accel_m_s2=6)).start()
     link = MAVLinkLink(LinkConfig(uri=f"udpout://127.0.0.1:{sim.port}", max_speed_m_s=3, accel_m_s2=4))
     try:
@@ -93,6 +104,11 @@ def _fault_trial(fault: str) -> dict:
 
 
 def _fence(segments: int) -> dict:
+    from sb3_worldvln.envs.mavlink.offline import fly_offline
+    from sb3_worldvln.envs.mavlink.safety import Geofence, SafetyConfig
+    from sb3_worldvln.envs.mavlink.vec_env import MAVLinkEnvConfig
+    from sb3_worldvln.envs.mavlink.vehicle_sim import SimVehicleConfig
+
     fence = Geofence(radius_m=3.0, min_altitude_m=1.0, max_altitude_m=4.0, margin_m=0.5)
     cfg = MAVLinkEnvConfig(segment_len=4, takeoff_altitude_m=2.0, log_dir=None,
                            safety=SafetyConfig(max_speed_m_s=4.0, max_accel_m_s2=6.0, max_yaw_rate_deg_s=180.0,
@@ -112,31 +128,21 @@ def _summary(trials: list[dict]) -> dict:
             for k in trials[0] if k != "first_try"}
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--trials", type=int, default=5)
-    parser.add_argument("--segments", type=int, default=1000, help="adversarial segments for the fence margin")
-    parser.add_argument("--json", default=None)
-    args = parser.parse_args()
+def run(args: argparse.Namespace) -> int:
     resets = [_reset_trial() for _ in range(args.trials)]
     results = {"reset": _summary(resets)}
     for fault in ("link_loss", "estop"):
         results[fault] = _summary([_fault_trial(fault) for _ in range(args.trials)])
     fence = _fence(args.segments)
-    print(f"{'case':10s} {'measure':30s} {'median s':>9s} {'max s':>7s}")
-    for case, measures in results.items():
-        for k, v in measures.items():
-            print(f"{case:10s} {k:30s} {v['median']:9.3f} {v['max']:7.3f}")
+    # Milliseconds in the table (print_table keeps one decimal); seconds in the report.
+    print_table([{"case": case, "measure": k, "median_ms": 1e3 * v["median"], "max_ms": 1e3 * v["max"]}
+                 for case, measures in results.items() for k, v in measures.items()],
+                ["case", "measure", "median_ms", "max_ms"])
     print(f"fence: worst margin {fence['worst_margin_m']:.3f} m (guard margin {fence['fence_margin_m']} m) over "
           f"{fence['segments']} adversarial segments, {fence['simulated_s']:.0f} s simulated in "
           f"{fence['wall_s']:.1f} s")
-    if args.json:
-        with open(args.json, "w") as f:
-            json.dump({"trials": args.trials, "vehicle": "SimVehicle, documented PX4 behaviour (lenient=False)",
-                       "first_reset_succeeded": f"{sum(r['first_try'] for r in resets)} of {len(resets)}",
-                       "results": results, "fence": fence, "python": sys.version.split()[0],
-                       "machine": platform.machine()}, f, indent=2)
-
-
-if __name__ == "__main__":
-    main()
+    write_json(args.json, {"trials": args.trials, "vehicle": "SimVehicle, documented PX4 behaviour (lenient=False)",
+                           "first_reset_succeeded": f"{sum(r['first_try'] for r in resets)} of {len(resets)}",
+                           "results": results, "fence": fence, "python": sys.version.split()[0],
+                           "machine": platform.machine()})
+    return 0

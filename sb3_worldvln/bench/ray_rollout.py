@@ -1,4 +1,5 @@
-"""GRPO rollout segments/s: the in-process batched env beside RayVecEnv with 1 and 2 actors, same total sub-envs.
+"""``sb3-worldvln bench ray``: GRPO rollout segments/s, the in-process batched env beside RayVecEnv with 1
+and 2 actors, same total sub-envs (needs the ``ray`` extra).
 
 Each variant builds GRPO on its env and times ``collect_rollouts`` (one rollout = every group's episode,
 at most ``--n-steps`` segments, masked slots of finished members included, as ``sb3-worldvln bench grpo``
@@ -7,7 +8,7 @@ outliers are interference, and the variants take turns repeat by repeat. One loc
 the Ray variants, each actor holding ``n_envs / actors`` sub-envs (whole groups) and one logical CPU (all
 variants live at once, so the instance has as many logical CPUs as the variants have actors)::
 
-    OMP_NUM_THREADS=1 python benchmarks/ray_rollout.py --json benchmarks/results/ray_rollout/tiny_32px.json
+    OMP_NUM_THREADS=1 sb3-worldvln bench ray --json benchmarks/results/ray_rollout/tiny_32px.json
 
 Beside it, the env alone: random segments stepped without a policy (the part the actors can run in
 parallel). The record also gives the bytes one segment moves between an actor and the driver (observation and
@@ -23,15 +24,15 @@ import platform
 import time
 
 import numpy as np
-import torch as th
 
 from sb3_worldvln.bench.common import positive_int, print_table, write_json
-from sb3_worldvln.envs.vec_env import AerialVLNVecEnv
-from sb3_worldvln.grpo import GRPO
+from sb3_worldvln.errors import UsageError
 
 
 def rollout_counter(env, args: argparse.Namespace):
     """A function that runs one GRPO ``collect_rollouts`` on ``env`` and returns its segments."""
+    from sb3_worldvln.grpo import GRPO
+
     model = GRPO(args.policy, env, group_size=args.group_size, n_steps=args.n_steps, batch_size=64, n_epochs=1,
                  seed=args.seed, policy_kwargs={"preset": args.preset})
     _, callback = model._setup_learn(10**9, None)
@@ -72,8 +73,7 @@ def segment_bytes(env) -> int:
                + np.prod(env.action_space.shape) * np.dtype(env.action_space.dtype).itemsize)
 
 
-def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--n-envs", type=positive_int, default=16, help="sub-envs in total, every variant")
     parser.add_argument("--group-size", type=positive_int, default=4)
     parser.add_argument("--n-steps", type=positive_int, default=8, help="segment slots per round")
@@ -85,23 +85,39 @@ def main() -> int:
     parser.add_argument("--repeats", type=positive_int, default=5)
     parser.add_argument("--min-time-s", type=float, default=1.0, help="least seconds per repeat")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--json", required=True)
-    args = parser.parse_args()
-    actor_counts = [int(a) for a in args.actors.split(",")]
-    for actors in actor_counts:
+
+
+def actor_counts(args: argparse.Namespace) -> list[int]:
+    """``--actors`` as integers, each splitting ``--n-envs`` into whole groups per actor."""
+    counts = []
+    for entry in args.actors.split(","):
+        actors = int(entry) if entry.strip().isdigit() else 0
         if actors < 1 or args.n_envs % (actors * args.group_size):
-            parser.error(f"--actors {actors}: n_envs={args.n_envs} must split into whole groups of "
-                         f"{args.group_size} per actor")
-    import ray
+            raise UsageError(f"--actors {entry}: each count must be an integer >= 1 that splits n_envs={args.n_envs} "
+                             f"into whole groups of {args.group_size} per actor")
+        counts.append(actors)
+    return counts
+
+
+def run(args: argparse.Namespace) -> int:
+    counts = actor_counts(args)
+    try:
+        import ray
+    except ImportError:
+        from sb3_worldvln.envs.ray_vec_env import INSTALL_HINT
+
+        raise UsageError(f"bench ray needs Ray, which is not installed: {INSTALL_HINT}") from None
+    import torch as th
 
     from sb3_worldvln.envs.ray_vec_env import RayVecEnv
+    from sb3_worldvln.envs.vec_env import AerialVLNVecEnv
 
     th.set_num_threads(1)
     env_kwargs = dict(height=args.height, width=args.width)
-    ray.init(num_cpus=sum(actor_counts), include_dashboard=False, log_to_driver=False, logging_level="warning")
+    ray.init(num_cpus=sum(counts), include_dashboard=False, log_to_driver=False, logging_level="warning")
     common = {"n_envs": args.n_envs, "group_size": args.group_size, "n_steps": args.n_steps,
               "policy": args.policy, "preset": args.preset, "height": args.height, "width": args.width}
-    variants = [("in-process", 0)] + [("ray", actors) for actors in actor_counts]
+    variants = [("in-process", 0)] + [("ray", actors) for actors in counts]
     envs, collectors, steppers = [], [], []
     rates, env_rates = [[] for _ in variants], [[] for _ in variants]
     try:
@@ -134,7 +150,3 @@ def main() -> int:
     print_table(records, ["env", "actors", "n_envs", "segments_per_s", "segments_per_s_median",
                            "env_only_segments_per_s", "segment_bytes"])
     return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())
