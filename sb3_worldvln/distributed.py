@@ -12,6 +12,10 @@ unchanged (and exactly as before) in one plain process:
   buckets, between ``backward`` and the optimizer step; :class:`GradientAllReduceHook` does it at the
   end of every backward pass for training loops one does not own (SB3's PPO);
 * :func:`all_reduce_values`: a few numbers summed or maxed over ranks (step counts, stop flags);
+  :func:`broadcast_object`: rank 0's picklable value on every rank (a checkpoint only it reads);
+  :class:`TensorSync`: in-place sum and broadcast of single tensors, for a module that must agree
+  across ranks inside its own forward pass (the tokenizer's dead-code restarts);
+* :func:`main_process_first`: rank 0 runs a block (a collection the others then read) before the rest;
 * :func:`check_identical`: a digest of a module's bits gathered from every rank (tests, debug flag);
 * :func:`main_process_only`: a decorator for writes (checkpoints, logs) that only rank 0 makes.
 
@@ -28,6 +32,7 @@ many samples their minibatch held.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import hashlib
 import os
@@ -45,6 +50,8 @@ from torch import nn
 BUCKET_BYTES = 25 * 2**20
 #: How long a collective waits for the other ranks before failing (a dead rank must not hang the rest).
 DEFAULT_TIMEOUT_S = 600.0
+#: How long :func:`main_process_first` lets the other ranks wait for rank 0 (a demonstration collection).
+MAIN_FIRST_TIMEOUT_S = 24 * 3600.0
 #: torchrun's variables that place a process; all or none of the first three must be set.
 TORCHRUN_VARIABLES = ("RANK", "WORLD_SIZE", "LOCAL_RANK", "MASTER_ADDR", "MASTER_PORT")
 
@@ -285,6 +292,65 @@ def all_gather_objects(value: Any, ctx: DistContext) -> list[Any]:
     gathered: list[Any] = [None] * ctx.world_size
     dist.all_gather_object(gathered, value)
     return gathered
+
+
+def broadcast_object(value: Any, ctx: DistContext, src: int = 0) -> Any:
+    """Rank ``src``'s ``value`` (picklable) on every rank; ``value`` itself at world size 1."""
+    if not ctx.active:
+        return value
+    holder = [value]
+    dist.broadcast_object_list(holder, src, device=ctx.device)
+    return holder[0]
+
+
+@dataclass(frozen=True)
+class TensorSync:
+    """In-place collectives on one tensor at a time, for code below the training layer that must agree
+    across ranks in the middle of a forward pass (it takes this object, not a process group). No-ops at
+    world size 1."""
+
+    ctx: DistContext
+
+    def sum_(self, tensor: th.Tensor) -> None:
+        """``tensor`` summed over ranks, in place."""
+        if self.ctx.active:
+            dist.all_reduce(tensor)
+
+    def broadcast_(self, tensor: th.Tensor) -> None:
+        """Rank 0's ``tensor`` on every rank, in place."""
+        if self.ctx.active:
+            dist.broadcast(tensor, 0)
+
+
+@contextlib.contextmanager
+def main_process_first(ctx: DistContext, timeout_s: float = MAIN_FIRST_TIMEOUT_S) -> Iterator[None]:
+    """Rank 0 runs the block first and the other ranks only once it has left it: for work whose result
+    the others then read instead of making it again (a demonstration collection, a download).
+
+    The others wait up to ``timeout_s`` on a gloo group of their own (the run's collectives keep their
+    shorter timeout).
+
+    :raises RuntimeError: on the other ranks, if rank 0's block raised (its own error is raised there).
+    """
+    if not ctx.active:
+        yield
+        return
+    group = dist.new_group(backend="gloo", timeout=timedelta(seconds=timeout_s))
+    done = th.zeros(1, dtype=th.uint8)
+    try:
+        if ctx.is_main:
+            try:
+                yield
+                done.fill_(1)
+            finally:
+                dist.broadcast(done, 0, group=group)
+        else:
+            dist.broadcast(done, 0, group=group)
+            if not done.item():
+                raise RuntimeError(f"rank {ctx.rank}: rank 0 failed in the work this rank waits for (see its error)")
+            yield
+    finally:
+        dist.destroy_process_group(group)
 
 
 class GradientAllReduceHook:

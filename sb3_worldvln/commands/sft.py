@@ -3,6 +3,13 @@
 Example (the CPU default preset, 10 minutes of training, a final 100-episode validation)::
 
     sb3-worldvln sft --suite uavflow --out runs/sft --episodes 2000 --minutes 10 --preset small
+
+Under torchrun it runs data-parallel (``docs/scaling.md``, "Stage 1 under torchrun")::
+
+    torchrun --standalone --nproc_per_node 2 -m sb3_worldvln.cli sft --suite uavflow --out runs/sft ...
+
+Rank 0 collects the demonstrations while the others wait, then each rank trains on its own part of them;
+rank 0 alone writes ``--out`` and prints.
 """
 
 from __future__ import annotations
@@ -109,10 +116,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from sb3_worldvln.distributed import init_distributed, shutdown
     from sb3_worldvln.model.config import make_config
-    from sb3_worldvln.sft import Trainer, collect_demonstrations
-    from sb3_worldvln.sft.data import DemoData
-    from sb3_worldvln.sft.state import CheckpointError
 
     try:  # a held-out style or a bad template file must fail before the demonstrations too
         _check_instructions(args.instructions)
@@ -134,18 +139,13 @@ def run(args: argparse.Namespace) -> int:
             tokenizer_weights(config.tokenizer_from, model_config)
         except (OSError, ValueError) as error:
             raise UsageError(f"--tokenizer-from: {error}") from None
-    demos = args.demos or os.path.join(args.out, "demos")
-    demo_seed = config.seed if args.demo_seed is None else args.demo_seed
-    manifest = collect_demonstrations(args.suite, demos, args.episodes, seed=demo_seed, n_envs=args.n_envs,
-                                      noise_prob=args.noise_prob, noise_scale=args.noise_scale,
-                                      instructions=args.instructions, height=args.height, width=args.width,
-                                      tokenizer=args.tokenizer)
-    print(f"[sft] demonstrations: {manifest['episodes']} episodes, {manifest['samples']} segments in {demos}")
-    trainer = Trainer(DemoData(demos), args.out, config)
+    ctx = init_distributed("cpu")
     try:
-        trainer.run(resume=args.resume)
-    except CheckpointError as error:
-        raise UsageError(f"--resume: {error}") from None
+        trainer = _train(args, config, ctx)
+    finally:
+        shutdown()
+    if not ctx.is_main:
+        return 0
     report = trainer.report
     for phase, stats in report["phases"].items():
         print(f"[sft] {phase}: {stats['steps']} steps, {stats['seconds']:.0f} s")
@@ -158,6 +158,36 @@ def run(args: argparse.Namespace) -> int:
               f"(NE {last['ne']:.2f} m)")
     print(f"[sft] model: {os.path.join(args.out, 'model.zip')}")
     return 0
+
+
+def _train(args: argparse.Namespace, config, ctx):
+    """Collect the demonstrations (rank 0 first: the others then find them complete and only read them)
+    and run the trainer on this rank's part of them."""
+    from sb3_worldvln.distributed import main_process_first
+    from sb3_worldvln.sft import Trainer, collect_demonstrations
+    from sb3_worldvln.sft.data import DemoData
+    from sb3_worldvln.sft.state import CheckpointError
+
+    demos = args.demos or os.path.join(args.out, "demos")
+    demo_seed = config.seed if args.demo_seed is None else args.demo_seed
+    with main_process_first(ctx):
+        manifest = collect_demonstrations(args.suite, demos, args.episodes, seed=demo_seed, n_envs=args.n_envs,
+                                          noise_prob=args.noise_prob, noise_scale=args.noise_scale,
+                                          instructions=args.instructions, height=args.height, width=args.width,
+                                          tokenizer=args.tokenizer, progress=ctx.is_main)
+    if ctx.is_main:
+        print(f"[sft] demonstrations: {manifest['episodes']} episodes, {manifest['samples']} segments in {demos}"
+              + (f"; {ctx.world_size} ranks, a part each" if ctx.active else ""))
+    try:
+        data = DemoData(demos, part=(ctx.rank, ctx.world_size))
+    except ValueError as error:
+        raise UsageError(str(error)) from None
+    trainer = Trainer(data, args.out, config, ctx=ctx)
+    try:
+        trainer.run(resume=args.resume)
+    except CheckpointError as error:
+        raise UsageError(f"--resume: {error}") from None
+    return trainer
 
 
 def _check_instructions(source: str) -> None:

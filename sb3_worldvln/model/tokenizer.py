@@ -17,6 +17,7 @@ most of the codebook never left its random initialisation and the latents used a
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Protocol
 
 import torch
 import torch.nn.functional as F
@@ -37,6 +38,17 @@ class QuantizerOutput:
     latent: torch.Tensor
     commitment_loss: torch.Tensor
     codebook_loss: torch.Tensor
+
+
+class RankSync(Protocol):
+    """The collectives of a data-parallel run that the dead-code restarts need
+    (:class:`sb3_worldvln.distributed.TensorSync`)."""
+
+    def sum_(self, tensor: torch.Tensor) -> None:
+        """``tensor`` summed over ranks, in place."""
+
+    def broadcast_(self, tensor: torch.Tensor) -> None:
+        """Rank 0's ``tensor`` on every rank, in place."""
 
 
 class MultiScaleQuantizer(nn.Module):
@@ -66,6 +78,10 @@ class MultiScaleQuantizer(nn.Module):
         # bias-corrected average is estimated again from the steps since.
         self.register_buffer("usage", torch.zeros(n_books, config.codebook_size), persistent=False)
         self.register_buffer("usage_updates", torch.zeros((), dtype=torch.long), persistent=False)
+        # Set while a data-parallel run trains the tokenizer: the code counts of every rank's batch update
+        # the usage (so every rank finds the same dead codes), and rank 0's restarted codebooks replace
+        # the others' (restarts draw rank-local residuals). None: this process alone.
+        self.rank_sync: RankSync | None = None
 
     @property
     def num_scales(self) -> int:
@@ -138,6 +154,8 @@ class MultiScaleQuantizer(nn.Module):
                 pools[b] = [flat]  # scales go coarse to fine: the one kept last is the finest
             else:
                 pools[b].append(flat)
+        if self.rank_sync is not None:
+            self.rank_sync.sum_(counts)
         used = counts.sum(1, keepdim=True) > 0
         share = counts / counts.sum(1, keepdim=True).clamp_min(1)
         decay = self.USAGE_DECAY
@@ -154,6 +172,8 @@ class MultiScaleQuantizer(nn.Module):
             pool = torch.cat(pools[b])
             self.codebooks[b, codes] = pool[torch.randint(len(pool), (len(codes),), device=pool.device)]
             self.usage[b, codes] = debias / size
+        if self.rank_sync is not None:
+            self.rank_sync.broadcast_(self.codebooks.data)
 
     def embed(self, tokens: list[torch.Tensor]) -> torch.Tensor:
         """Sum of the upsampled code vectors of the given scales (a prefix of all scales is allowed).

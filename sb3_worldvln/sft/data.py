@@ -27,6 +27,8 @@ class DemoData:
     """All shards of a demonstration folder, concatenated (frames uint8 in memory).
 
     :param path: folder written by :func:`~sb3_worldvln.sft.demos.collect_demonstrations`.
+    :param part: ``(rank, world_size)``: only the ``rank``-th of ``world_size`` consecutive runs of the
+        folder's episodes (:func:`episode_range`) is read, a data-parallel rank's share (default: all).
     Attributes: ``frames`` (F, H, W, 3) uint8, ``video_start`` / ``video_len`` (E,), ``episode_ids``
     (E,), ``categories`` (E,), and per sample ``sample_episode``, ``segment``, ``instruction``,
     ``state``, ``expert_action``, ``action`` (see the demos module); ``perturbed`` (N,) bool, the
@@ -39,7 +41,7 @@ class DemoData:
     its label, can use every sample.
     """
 
-    def __init__(self, path: str | os.PathLike) -> None:
+    def __init__(self, path: str | os.PathLike, part: tuple[int, int] = (0, 1)) -> None:
         with open(os.path.join(path, MANIFEST)) as f:
             self.manifest = json.load(f)
         if not self.manifest["shards"]:
@@ -47,11 +49,21 @@ class DemoData:
         self.env_config = dict(self.manifest["env_config"])
         self.segment_len = int(self.env_config["segment_len"])
         self.context_frames = int(self.env_config["context_frames"])
+        self.part = part
+        lo, hi = episode_range(sum(s["episodes"] for s in self.manifest["shards"]), *part)
+        self.first_episode, self.first_sample = lo, 0
         parts: dict[str, list[np.ndarray]] = {}
-        frame_offset = episode_offset = 0
+        frame_offset = episode_offset = shard_start = 0
         for shard in self.manifest["shards"]:
+            a, b = max(lo - shard_start, 0), min(hi - shard_start, shard["episodes"])
+            shard_start += shard["episodes"]
+            if a >= b:  # none of this part's episodes: not read
+                self.first_sample += shard["samples"] if a > 0 else 0
+                continue
             with np.load(os.path.join(path, shard["file"])) as d:
                 arrays = {k: d[k] for k in d.files}
+            self.first_sample += int(np.sum(arrays["sample_episode"] < a))
+            arrays = _episodes_of(arrays, a, b)
             arrays["video_start"] = arrays["video_start"] + frame_offset
             arrays["sample_episode"] = arrays["sample_episode"] + episode_offset
             frame_offset += len(arrays["frames"])
@@ -70,6 +82,16 @@ class DemoData:
 
     def __len__(self) -> int:
         return len(self.segment)
+
+    @property
+    def samples(self) -> slice:
+        """Where this part's samples lie among all samples of the folder."""
+        return slice(self.first_sample, self.first_sample + len(self))
+
+    @property
+    def episodes(self) -> slice:
+        """Where this part's episodes lie among all episodes of the folder."""
+        return slice(self.first_episode, self.first_episode + len(self.episode_ids))
 
     def segment_frames(self, index: np.ndarray) -> np.ndarray:
         """(B, K + 1, H, W, 3) uint8: the frame before each sample's segment, then its K frames (the
@@ -100,6 +122,37 @@ def goal_in_body_frame(goal: np.ndarray, pose: np.ndarray) -> np.ndarray:
     offset = rotate_xy(goal[:, :3] - pose[:, :3], -pose[:, 3])  # forward, left, up
     turn = goal[:, 3:] - pose[:, 3:]
     return np.concatenate([offset / GOAL_SCALE_M, np.sin(turn), np.cos(turn)], 1).astype(np.float32)
+
+
+def episode_range(n_episodes: int, rank: int, world_size: int) -> tuple[int, int]:
+    """``[lo, hi)``: the episodes (of ``n_episodes``, in the folder's order) of part ``rank`` of
+    ``world_size``, consecutive runs that differ in length by at most one.
+
+    :raises ValueError: for a rank outside ``[0, world_size)``, or fewer episodes than parts.
+    """
+    if not 0 <= rank < world_size:
+        raise ValueError(f"part ({rank}, {world_size}) is not valid; the rank must lie in [0, {world_size})")
+    if n_episodes < world_size:
+        raise ValueError(f"{n_episodes} demonstration episodes cannot be split over {world_size} ranks; "
+                         f"collect at least {world_size}")
+    return rank * n_episodes // world_size, (rank + 1) * n_episodes // world_size
+
+
+_EPISODE_KEYS = ("episode_ids", "categories")
+_SAMPLE_KEYS = ("segment", "instruction", "state", "expert_action", "action")
+
+
+def _episodes_of(arrays: dict[str, np.ndarray], a: int, b: int) -> dict[str, np.ndarray]:
+    """A shard's arrays (see the demos module) cut to its episodes ``a`` to ``b - 1``."""
+    starts = np.append(arrays["video_start"], len(arrays["frames"]))
+    keep = (arrays["sample_episode"] >= a) & (arrays["sample_episode"] < b)
+    return {
+        "frames": arrays["frames"][starts[a] : starts[b]],
+        "video_start": arrays["video_start"][a:b] - starts[a],
+        "sample_episode": arrays["sample_episode"][keep] - a,
+        **{key: arrays[key][a:b] for key in _EPISODE_KEYS},
+        **{key: arrays[key][keep] for key in _SAMPLE_KEYS},
+    }
 
 
 def demo_goals(data: DemoData) -> np.ndarray:
@@ -150,6 +203,22 @@ class TokenCache:
         latent_start = np.asarray(latent_start, np.int64)
         return cls([np.concatenate(p) for p in per_scale], latent_start,
                    sample_latent_rows(data, latent_start, r))
+
+    @classmethod
+    def concatenate(cls, parts: list[TokenCache]) -> TokenCache:
+        """The cache of consecutive parts' demonstrations together (``parts`` in episode order): what
+        :meth:`build` gives for all of them at once."""
+        offsets = np.cumsum([0] + [len(p.tokens[0]) for p in parts[:-1]])
+        return cls([torch.cat([p.tokens[s] for p in parts]) for s in range(len(parts[0].tokens))],
+                   np.concatenate([p.latent_start + o for p, o in zip(parts, offsets)]),
+                   torch.cat([p.sample_latents + int(o) for p, o in zip(parts, offsets)]))
+
+    def part(self, data: DemoData) -> TokenCache:
+        """The cache of ``data``, a part of the demonstrations this cache holds (:attr:`DemoData.part`)."""
+        starts = np.append(self.latent_start, len(self.tokens[0]))
+        first, last = starts[data.episodes.start], starts[data.episodes.stop]
+        return TokenCache([t[first:last] for t in self.tokens], self.latent_start[data.episodes] - first,
+                          self.sample_latents[data.samples] - int(first))
 
     def save(self, path: str | os.PathLike) -> None:
         import io

@@ -211,8 +211,8 @@ class Checkpoints(Hook):
             self.save(trainer)
 
     def on_phase_end(self, trainer: Trainer, phase: str) -> None:
-        if phase == "cache":
-            trainer.cache.save(os.path.join(trainer.out_dir, TOKENS))
+        if phase == "cache":  # every rank's tokens, so that a resume at any world size finds its part
+            trainer.run_cache.save(os.path.join(trainer.out_dir, TOKENS))
         self.save(trainer)
 
     def on_run_end(self, trainer: Trainer) -> None:

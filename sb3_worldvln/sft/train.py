@@ -27,6 +27,17 @@ is a zip that ``PPO.load``, ``GRPO.load`` and ``GRPO(...).set_parameters`` read.
 (``checkpoint.pt``: the :class:`~sb3_worldvln.sft.state.TrainState` and the weights) are written
 atomically every ``checkpoint_minutes`` and at the end of every phase; ``resume=True`` continues from it.
 
+Data-parallel (launched by torchrun, see ``docs/scaling.md``): each rank trains on its own consecutive part
+of the demonstrations (``DemoData(path, part=(rank, world_size))``) and encodes only that part's videos in
+the cache phase; every step's gradients are averaged over the ranks before the clip, weighted by their
+batches, so the weights stay identical on every rank. The ranks draw their batches from one shared
+generator (each keeps its own draw), run on rank 0's clock (its step seconds, so every rank takes the same
+steps and reads the same learning rate and averaging points), average the logged losses, and evaluate a
+share of the episodes each. Rank 0 alone runs the hooks that write (``output_only``) and alone reads the
+run folder: a checkpoint and the token cache it loads reach the others over the process group. The run's
+files are those of one process (``tokens.npz`` holds every rank's tokens), so ``resume`` works at any world
+size. At world size 1 nothing of this runs: the run is the single-process one, bit for bit.
+
 The pieces: :mod:`~sb3_worldvln.sft.config` (settings), :mod:`~sb3_worldvln.sft.state` (the typed state
 and the checkpoint file), :mod:`~sb3_worldvln.sft.losses` (the main phase's losses of a batch),
 :mod:`~sb3_worldvln.sft.budget` (how long a phase's loop runs), :mod:`~sb3_worldvln.sft.hooks` (logs,
@@ -47,6 +58,17 @@ import numpy as np
 import torch
 from torch import nn
 
+from sb3_worldvln.distributed import (
+    DistContext,
+    TensorSync,
+    all_gather_objects,
+    all_reduce_gradients,
+    all_reduce_values,
+    broadcast_module,
+    broadcast_object,
+    current_context,
+    sync_buffers,
+)
 from sb3_worldvln.io import atomic_save_model
 from sb3_worldvln.model.action_decoder import VideoActionTeacher, alignment_loss
 from sb3_worldvln.model.config import WorldVLNConfig
@@ -57,7 +79,14 @@ from sb3_worldvln.sft.data import GOAL_VALUES, DemoData, TokenCache, demo_goals
 from sb3_worldvln.sft.hooks import CHECKPOINT, MODEL_ZIP, TOKENIZER_ZIP, TOKENS, Hook, default_hooks, snapshot_path
 from sb3_worldvln.sft.language import LanguageHead, demo_language_labels
 from sb3_worldvln.sft.losses import MainBatch, MainObjective
-from sb3_worldvln.sft.state import PhaseStats, TrainState, load_checkpoint, save_checkpoint, smoothed_loss
+from sb3_worldvln.sft.state import (
+    CheckpointError,
+    PhaseStats,
+    TrainState,
+    load_checkpoint,
+    save_checkpoint,
+    smoothed_loss,
+)
 
 # Re-exported: the names scripts import from this module.
 __all__ = ["CHECKPOINT", "LR_SCHEDULES", "MODEL_ZIP", "TOKENIZER_ZIP", "SFTConfig", "Trainer", "build_model",
@@ -102,13 +131,24 @@ class Trainer:
     :param out_dir: checkpoints, token cache, tensorboard logs (``tb/``), ``tokenizer.zip``, ``model.zip``,
         ``history.json``.
     :param hooks: what runs at the run's fixed points (:mod:`~sb3_worldvln.sft.hooks`); default
-        :func:`~sb3_worldvln.sft.hooks.default_hooks`. Only hooks write files.
+        :func:`~sb3_worldvln.sft.hooks.default_hooks`. Only hooks write files; on ranks other than 0 those
+        with ``output_only`` are left out.
+    :param ctx: this process's place in a data-parallel run (default: the process group joined, if any);
+        ``data`` must be its part (:attr:`DemoData.part`).
+    :raises ValueError: if ``data`` is not this rank's part.
     """
 
     def __init__(self, data: DemoData, out_dir: str | os.PathLike, config: SFTConfig, progress: bool = True,
-                 hooks: list[Hook] | None = None) -> None:
-        self.data, self.out_dir, self.config, self.progress = data, os.fspath(out_dir), config, progress
-        os.makedirs(self.out_dir, exist_ok=True)
+                 hooks: list[Hook] | None = None, ctx: DistContext | None = None) -> None:
+        self.ctx = ctx = current_context() if ctx is None else ctx
+        if tuple(data.part) != (ctx.rank, ctx.world_size):
+            raise ValueError(f"the demonstrations are part {tuple(data.part)} (rank, world size), but this process "
+                             f"is rank {ctx.rank} of {ctx.world_size}; load DemoData(path, part=({ctx.rank}, "
+                             f"{ctx.world_size}))")
+        self.data, self.out_dir, self.config = data, os.fspath(out_dir), config
+        self.progress = progress and ctx.is_main
+        if ctx.is_main:
+            os.makedirs(self.out_dir, exist_ok=True)
         torch.manual_seed(config.seed)
         self.model = build_model(dict(data.env_config), config.preset, config.model_overrides, config.seed)
         self.policy = self.model.policy
@@ -131,8 +171,12 @@ class Trainer:
             self.language_labels = demo_language_labels(spec["suite"], spec["split"], data.episode_ids)
         self.objective = MainObjective(self.policy, config, self.goal_head, self.language_head)
         self.state = TrainState(rng=np.random.default_rng(config.seed))
-        self.hooks = default_hooks(progress) if hooks is None else hooks
-        self.cache: TokenCache | None = None
+        hooks = default_hooks(self.progress) if hooks is None else hooks
+        self.hooks = [hook for hook in hooks if ctx.is_main or not hook.output_only]
+        # Every rank's (samples, labelled samples): each draws every rank's batch from the shared generator.
+        self.part_sizes = all_gather_objects((len(data), len(data.labelled)), ctx)
+        self.cache: TokenCache | None = None  # of this rank's part
+        self.run_cache: TokenCache | None = None  # of every rank's, on rank 0 as the cache phase ends
         self.perturbed_rows: torch.Tensor | None = None  # (N_lat,) bool, set with the cache
         self.report: dict | None = None
         self.k_lat = self.mconfig.clip_latent_frames
@@ -142,6 +186,9 @@ class Trainer:
         """Run (or continue) every phase; returns the SB3 model, also saved as ``model.zip``."""
         if resume:
             self.load_checkpoint()
+        for module in self._modules().values():
+            if module is not None:
+                broadcast_module(module, self.ctx)
         if self.state.phase == "done":
             # A finished run continues its main phase: with a larger budget it trains on, else it only
             # evaluates and saves again. The main phase's step and elapsed time are still in the state.
@@ -154,6 +201,7 @@ class Trainer:
                 getattr(self, f"_phase_{phase}")()
                 self.state.phase_stats[phase] = PhaseStats(self.state.step, self.state.elapsed)
                 self._call("on_phase_end", phase)
+                self.run_cache = None  # saved by then; rank 0 need not hold every rank's tokens
             self.state.phase = "done"
             if self.config.final_eval_episodes:
                 with self._averaged_weights():  # the final evaluation scores the model the run saves
@@ -181,9 +229,18 @@ class Trainer:
             t0 = time.perf_counter()
             scalars = step_fn()
             seconds = time.perf_counter() - t0
-            state.record_step(scalars, seconds, samples_per_step)
+            if self.ctx.active:
+                scalars, seconds = self._agree(scalars, seconds)
+            state.record_step(scalars, seconds, samples_per_step * self.ctx.world_size)
             self._call("on_step", scalars, seconds)
         self._call("on_loop_end")
+
+    def _agree(self, scalars: dict[str, float], seconds: float) -> tuple[dict[str, float], float]:
+        """The step's scalars averaged over ranks (equal batches) and rank 0's step seconds: one clock and
+        one set of smoothed losses, so every rank takes the same steps and keeps the same tokenizer."""
+        ctx = self.ctx
+        summed = all_reduce_values([*scalars.values(), seconds if ctx.is_main else 0.0], ctx)
+        return {key: value / ctx.world_size for key, value in zip(scalars, summed)}, summed[-1]
 
     def _call(self, point: str, *args) -> None:
         for hook in self.hooks:
@@ -196,17 +253,26 @@ class Trainer:
             self.tokenizer.requires_grad_(False)
             return
         self.tokenizer.requires_grad_(True)
+        if self.ctx.active:
+            self.tokenizer.quantizer.rank_sync = TensorSync(self.ctx)
         try:
             batch = self.config.tokenizer_batch_size
             self._loop("tokenizer", lambda: self.tokenizer_step(self._sample(batch, labelled=False)), batch)
         finally:
             self.tokenizer.requires_grad_(False)  # frozen from here on, as the paper freezes its VAE
+            self.tokenizer.quantizer.rank_sync = None
 
     def _phase_cache(self) -> None:
         t0 = time.perf_counter()
         self.tokenizer.eval()
         self._set_cache(TokenCache.build(self.tokenizer, self.data, progress=self.progress))
-        self.state.elapsed = time.perf_counter() - t0
+        self.run_cache = self.cache
+        seconds = time.perf_counter() - t0
+        if self.ctx.active:  # rank 0 saves every rank's tokens; the phase lasts as long as the slowest rank
+            parts = all_gather_objects(self.cache, self.ctx)
+            self.run_cache = TokenCache.concatenate(parts) if self.ctx.is_main else None
+            seconds = all_reduce_values([seconds], self.ctx, "max")[0]
+        self.state.elapsed = seconds
         self.state.train_seconds += self.state.elapsed
 
     def _phase_teacher(self) -> None:
@@ -226,14 +292,14 @@ class Trainer:
         """One tokenizer update on the K + 1 frame clips of samples ``index`` (the tokenizer must
         require gradients, as in the tokenizer phase)."""
         losses = self.tokenizer.losses(torch.from_numpy(self.data.segment_frames(index)))
-        self._step("tokenizer", losses["loss"], self.tokenizer.parameters())
+        self._step("tokenizer", losses["loss"], self.tokenizer.parameters(), len(index))
         return {k: float(v.detach()) for k, v in losses.items()}
 
     def teacher_step(self, index: np.ndarray) -> dict[str, float]:
         """One teacher update: raw frames of samples ``index`` -> their expert actions."""
         frames = torch.from_numpy(self.data.segment_frames(index))
         loss = self.teacher.action_loss(self.teacher(frames), torch.from_numpy(self.data.expert_action[index]))
-        self._step("teacher", loss, self.teacher.parameters())
+        self._step("teacher", loss, self.teacher.parameters(), len(index))
         return {"loss": float(loss.detach())}
 
     def align_step(self, index: np.ndarray) -> dict[str, float]:
@@ -243,13 +309,13 @@ class Trainer:
             latents = self.tokenizer.embed(self._ensure_cache().batch(index))
         tokens = self.decoder.embed(latents[:, -self.k_lat - 1 : -self.k_lat], latents[:, -self.k_lat :])
         loss = alignment_loss(tokens, target)
-        self._step("align", loss, self.optimizer("align").param_groups[0]["params"])
+        self._step("align", loss, self.optimizer("align").param_groups[0]["params"], len(index))
         return {"loss": float(loss.detach())}
 
     def main_step(self, index: np.ndarray) -> dict[str, float]:
         """One update of text encoder, world model and decoder on L_wm + L_act of samples ``index``."""
         losses = self.main_losses(index)
-        self._step("main", losses["loss"], self.optimizer("main").param_groups[0]["params"])
+        self._step("main", losses["loss"], self.optimizer("main").param_groups[0]["params"], len(index))
         return {k: float(v.detach()) for k, v in losses.items()}
 
     def main_losses(self, index: np.ndarray) -> dict[str, torch.Tensor]:
@@ -277,29 +343,36 @@ class Trainer:
             language=language,
         )
 
-    def _step(self, phase: str, loss: torch.Tensor, params) -> None:
-        opt = self.optimizer(phase)
+    def _step(self, phase: str, loss: torch.Tensor, params, samples: int) -> None:
+        """One update of ``params`` on ``loss``, a mean over ``samples`` samples (the gradients' weight
+        in the mean over ranks)."""
+        opt, params = self.optimizer(phase), list(params)
         opt.zero_grad(set_to_none=True)
         loss.backward()
-        nn.utils.clip_grad_norm_(list(params), self.config.grad_clip)
+        all_reduce_gradients(params, self.ctx, weight=samples)
+        nn.utils.clip_grad_norm_(params, self.config.grad_clip)
         opt.step()
+        sync_buffers(self.policy, self.ctx)  # the text encoder's mask of the words training has seen
 
     def _sample(self, n: int | None = None, labelled: bool = True) -> np.ndarray:
-        """Random sample indices: of labelled samples (the default; see :class:`DemoData`), or of all
-        (the tokenizer learns to encode every frame, perturbed ones included)."""
+        """Random sample indices of this rank's part: of labelled samples (the default; see
+        :class:`DemoData`), or of all (the tokenizer learns to encode every frame, perturbed ones included).
+        Every rank draws every rank's indices in rank order and keeps its own, so the generator's state is
+        the same on every rank (a checkpoint's resumes at any world size)."""
         n = n or self.config.batch_size
-        rng = self.state.rng
-        if not labelled:
-            return rng.integers(0, len(self.data), n)
-        return self.data.labelled[rng.integers(0, len(self.data.labelled), n)]
+        draws = [self.state.rng.integers(0, sizes[1] if labelled else sizes[0], n) for sizes in self.part_sizes]
+        index = draws[self.ctx.rank]
+        return self.data.labelled[index] if labelled else index
 
     def _set_cache(self, cache: TokenCache) -> None:
         self.cache = cache
         self.perturbed_rows = cache.perturbed_rows(self.data, self.k_lat) if self.data.perturbed.any() else None
 
     def _ensure_cache(self) -> TokenCache:
+        """This rank's part of the token cache; read from ``OUT/tokens.npz`` (by rank 0) when resuming."""
         if self.cache is None:
-            self._set_cache(TokenCache.load(os.path.join(self.out_dir, TOKENS)))
+            whole = TokenCache.load(os.path.join(self.out_dir, TOKENS)) if self.ctx.is_main else None
+            self._set_cache(broadcast_object(whole, self.ctx).part(self.data))
         return self.cache
 
     def _scored_clips(self, index: np.ndarray) -> torch.Tensor | None:
@@ -344,9 +417,17 @@ class Trainer:
         :raises ~sb3_worldvln.sft.state.CheckpointError: if the file is not a checkpoint this version reads.
         """
         path = os.path.join(self.out_dir, CHECKPOINT)
-        if not os.path.exists(path):
+        payload = None
+        if self.ctx.is_main:  # the others get rank 0's (or its error): only it reads the run folder
+            try:
+                payload = load_checkpoint(path) if os.path.exists(path) else None
+            except CheckpointError as error:
+                payload = error
+        payload = broadcast_object(payload, self.ctx)
+        if isinstance(payload, CheckpointError):
+            raise payload
+        if payload is None:
             return False
-        payload = load_checkpoint(path)
         for name, module in self._modules().items():
             if module is not None:
                 module.load_state_dict(payload["modules"][name])
@@ -356,23 +437,46 @@ class Trainer:
     # ---------------------------------------------------------------------------------- output
     def evaluate(self, episodes: int, split: str = "val") -> dict:
         """Success rate of the current policy on ``episodes`` episodes of ``split`` (kept in the state's
-        history and handed to the hooks' ``on_evaluation``)."""
+        history and handed to the hooks' ``on_evaluation``). Data-parallel, each rank runs every
+        ``world_size``-th of the episodes and all get the record of all; their torch generators are left
+        as they were, so they stay alike."""
         from sb3_worldvln.evaluation import SB3Policy, evaluate
 
         self.policy.set_training_mode(False)
         env_config = {k: v for k, v in self.data.env_config.items() if k != "suite"}
+        suite = self.data.env_config["suite"]
         t0 = time.perf_counter()
-        result = evaluate(SB3Policy(self.model), self.data.env_config["suite"], split, episodes=episodes,
-                          progress=False, **env_config)
+        if self.ctx.active:
+            result, seconds = self._evaluate_shared(episodes, split, env_config)
+        else:
+            result = evaluate(SB3Policy(self.model), suite, split, episodes=episodes, progress=False, **env_config)
+            seconds = time.perf_counter() - t0
         self.policy.set_training_mode(True)
         summary = result.summary()
         record = {"total_steps": self.state.total_steps, "train_seconds": self.state.train_seconds,
                   "split": split, "episodes": episodes, "sr": summary["sr"], "ne": summary["ne"],
                   "classes": {c: v["sr"] for c, v in summary["classes"].items()},
-                  "eval_seconds": time.perf_counter() - t0}
+                  "eval_seconds": seconds}
         self.state.history.append(record)
         self._call("on_evaluation", record)
         return record
+
+    def _evaluate_shared(self, episodes: int, split: str, env_config: dict):
+        """This rank's share of an evaluation, gathered: (the result of all episodes, the slowest rank's
+        seconds)."""
+        from sb3_worldvln.evaluation import SUITE_ALIASES, EvalResult, SB3Policy, balanced_order, evaluate
+
+        ctx, suite = self.ctx, SUITE_ALIASES[self.data.env_config["suite"]]
+        share = balanced_order(suite, split)[:episodes][ctx.rank :: ctx.world_size]
+        rng, t0 = torch.get_rng_state(), time.perf_counter()
+        records = []
+        if share:
+            records = evaluate(SB3Policy(self.model), suite, split, episodes=share, progress=False,
+                               **env_config).episodes
+        torch.set_rng_state(rng)
+        gathered = all_gather_objects((records, time.perf_counter() - t0), ctx)
+        merged = sorted((r for part, _ in gathered for r in part), key=lambda r: r["episode_id"])
+        return EvalResult(suite, split, "fixed", "SB3Policy", merged), max(seconds for _, seconds in gathered)
 
     def save_model(self, path: str) -> None:
         """Write the SB3 model zip atomically (a crash never leaves a truncated zip). Once the weight
@@ -410,8 +514,9 @@ class Trainer:
             "demonstrations": {"episodes": int(len(self.data.episode_ids)), "samples": len(self.data),
                                "labelled": int(len(self.data.labelled))},
             "phases": phases,
-            "main_samples_per_s": (main.get("steps", 0) * self.config.batch_size / main["seconds"]
-                                   if main.get("seconds") else None),
+            "world_size": self.ctx.world_size,
+            "main_samples_per_s": (main.get("steps", 0) * self.config.batch_size * self.ctx.world_size
+                                   / main["seconds"] if main.get("seconds") else None),
             "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
             "final_losses": state.loss_ema,
             "tokenizer_kept": state.tokenizer_kept,
@@ -440,10 +545,14 @@ def supervised_pretrain(
 
     :param config: an :class:`SFTConfig`, or its fields as keyword arguments.
     :param resume: continue from ``out_dir/checkpoint.pt`` (phase, step, weights, optimizers).
+
+    In a process group (torchrun, :func:`~sb3_worldvln.distributed.init_distributed`), data-parallel on
+    this rank's part of the demonstrations.
     """
     if config is None:
         config = SFTConfig(**config_kwargs)
     elif config_kwargs:
         raise ValueError("pass either config or its fields, not both")
-    trainer = Trainer(DemoData(demos), out_dir, config, progress)
+    ctx = current_context()
+    trainer = Trainer(DemoData(demos, part=(ctx.rank, ctx.world_size)), out_dir, config, progress, ctx=ctx)
     return trainer.run(resume=resume)

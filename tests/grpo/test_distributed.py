@@ -3,13 +3,11 @@ identical after every optimizer step, rank 0 the only writer, global timesteps, 
 world size 1; world size 1 is the plain single-process run; the weighted gradient all-reduce and the
 entry's config."""
 
-import os
 import pathlib
-import socket
 
 import pytest
 import torch as th
-import torch.multiprocessing as mp
+from distributed_util import files_under, join_as_rank, run_ranks
 from stable_baselines3.common.callbacks import BaseCallback
 
 pytest.importorskip("sb3_worldvln.envs.vec_env")
@@ -84,12 +82,6 @@ def _config(algo: str, rank: int = 0, **changes) -> DistributedTrainConfig:
     return DistributedTrainConfig(**config)
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def _reduce_check(ctx: DistContext) -> dict:
     """Rank r: a has grad r + 1 with weight r + 1, b a grad on rank 1 only, c none anywhere."""
     a, b, c = (th.nn.Parameter(th.zeros(3)) for _ in range(3))
@@ -100,16 +92,11 @@ def _reduce_check(ctx: DistContext) -> dict:
     return {"a": a.grad.tolist(), "b": b.grad.tolist(), "c": c.grad}
 
 
-def _worker(rank: int, world_size: int, port: int, root: str, algo: str, queue) -> None:
+def _worker(rank: int, world_size: int, port: int, queue, root: str, algo: str) -> None:
     """One torchrun-like rank: torchrun's variables, its own working directory, a training run."""
-    os.environ.update(RANK=str(rank), WORLD_SIZE=str(world_size), LOCAL_RANK=str(rank),
-                      MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), OMP_NUM_THREADS="1")
-    th.set_num_threads(1)
+    join_as_rank(rank, world_size, port, root)
     from sb3_worldvln.distributed import init_distributed, shutdown
 
-    workdir = pathlib.Path(root) / f"rank{rank}"
-    workdir.mkdir()
-    os.chdir(workdir)
     try:
         reduced = _reduce_check(init_distributed("cpu", timeout_s=TIMEOUT_S))
         recorder = Recorder()
@@ -120,22 +107,9 @@ def _worker(rank: int, world_size: int, port: int, root: str, algo: str, queue) 
         shutdown()
 
 
-def _run_ranks(algo: str, root: pathlib.Path, world_size: int = 2) -> dict[int, dict]:
-    context = mp.get_context("spawn")
-    queue = context.SimpleQueue()
-    mp.start_processes(_worker, args=(world_size, _free_port(), str(root), algo, queue), nprocs=world_size,
-                       start_method="spawn")
-    results = dict(queue.get() for _ in range(world_size))
-    return results
-
-
-def _files(folder: pathlib.Path) -> list[str]:
-    return sorted(str(p.relative_to(folder)) for p in folder.rglob("*") if p.is_file())
-
-
 @pytest.mark.parametrize("algo", ["grpo", "ppo"])
 def test_two_ranks_stay_identical_and_only_rank_0_writes(tmp_path, algo):
-    results = _run_ranks(algo, tmp_path)
+    results = run_ranks(_worker, 2, str(tmp_path), algo)
     first, second = results[0], results[1]
     assert len(first["steps"]) >= 2, first["steps"]
     assert first["steps"] == second["steps"], "the ranks' weights differ after an optimizer step"
@@ -147,8 +121,8 @@ def test_two_ranks_stay_identical_and_only_rank_0_writes(tmp_path, algo):
     # Timesteps are the run's, all ranks together, the same on both.
     assert first["num_timesteps"] == second["num_timesteps"] >= CONFIGS[algo]["timesteps"]
 
-    assert _files(tmp_path / "rank1") == []
-    written = _files(tmp_path / "rank0")
+    assert files_under(tmp_path / "rank1") == []
+    written = files_under(tmp_path / "rank0")
     assert {"run/config.yml", "run/model.zip"} <= set(written), written
     assert any(name.startswith(f"run/tensorboard/{algo.upper()}_1/events") for name in written), written
     assert any(name.startswith("run/checkpoints/") for name in written), written
