@@ -4,6 +4,7 @@ part of the demonstrations, rank 0 the only writer, a resume of its run at world
 the single-process run, bit for bit."""
 
 import copy
+import json
 import os
 
 import numpy as np
@@ -26,6 +27,7 @@ STEPS = dict(tokenizer=MultiScaleQuantizer.RESTART_EVERY + 1, teacher=2, align=2
 SETTINGS = dict(teacher=True, tokenizer_batch_size=4, eval_every_minutes=1e-6, eval_episodes=3,
                 final_eval_episodes=2, average_from_minutes=0, average_every=1, checkpoint_minutes=1e-6,
                 snapshot_minutes=(1e-6,))
+RESUMED = {**SETTINGS, "eval_every_minutes": 0, "final_eval_episodes": 0, "snapshot_minutes": ()}
 
 
 @pytest.fixture(scope="module")
@@ -59,10 +61,19 @@ def _worker(rank: int, world_size: int, port: int, queue, demos: str, root: str)
                           hooks=[*default_hooks(progress=False), recorder], ctx=ctx)
         trainer.run()
         state = trainer.state
-        queue.put((rank, {"steps": recorder.steps, "episodes": data.episode_ids.tolist(), "history": state.history,
-                          "samples": state.samples, "rng": state.rng.bit_generator.state,
-                          "torch_rng": torch.get_rng_state().numpy().tobytes(), "final": module_digest(trainer.policy),
-                          "average": state.weight_average.count, "kept": state.tokenizer_kept}))
+        result = {"steps": recorder.steps, "episodes": data.episode_ids.tolist(), "history": state.history,
+                  "samples": state.samples, "rng": state.rng.bit_generator.state,
+                  "torch_rng": torch.get_rng_state().numpy().tobytes(), "final": module_digest(trainer.policy),
+                  "average": state.weight_average.count, "kept": state.tokenizer_kept}
+        # Resumed at world size 2, one more main step: only rank 0 has the run folder, the others get its
+        # checkpoint and token cache over the process group.
+        resumed = StepDigests()
+        trainer = Trainer(data, "run", _config(max_steps={**STEPS, "main": STEPS["main"] + 1}, **RESUMED),
+                          progress=False, hooks=[*default_hooks(progress=False), resumed], ctx=ctx)
+        trainer.run(resume=True)
+        result.update(resumed=resumed.steps, resumed_rng=trainer.state.rng.bit_generator.state,
+                      resumed_samples=trainer.state.samples)
+        queue.put((rank, result))
     finally:
         shutdown()
 
@@ -91,6 +102,11 @@ def test_two_ranks_stay_identical_on_their_own_parts_and_only_rank_0_writes_then
     assert any(name.startswith("model_") and name.endswith("min.zip") for name in written), written
     assert any(name.startswith("tb/events") for name in written), written
 
+    # Resumed at world size 2: one more step, still identical.
+    assert [s[:2] for s in first["resumed"]] == [("main", STEPS["main"] + 1)]
+    assert first["resumed"] == second["resumed"] and first["resumed_rng"] == second["resumed_rng"]
+    assert files_under(tmp_path / "rank1") == []
+
     _resume_at_world_size_one(demos, tmp_path / "rank0" / "run", first)
 
 
@@ -98,20 +114,21 @@ def _resume_at_world_size_one(demos, run, result: dict) -> None:
     """Rank 0's run continued in this plain process on every episode: its state, its tokens (those of
     all episodes, as one process caches them), two more main steps."""
     recorder = StepDigests()
-    settings = {**SETTINGS, "eval_every_minutes": 0, "final_eval_episodes": 0, "snapshot_minutes": ()}
-    trainer = Trainer(DemoData(demos), run, _config(max_steps={**STEPS, "main": STEPS["main"] + 2}, **settings),
+    main = STEPS["main"] + 1
+    trainer = Trainer(DemoData(demos), run, _config(max_steps={**STEPS, "main": main + 2}, **RESUMED),
                       progress=False, hooks=[*default_hooks(progress=False), recorder])
     assert trainer.load_checkpoint()
-    assert trainer.state.rng.bit_generator.state == result["rng"] and trainer.state.samples == result["samples"]
+    assert trainer.state.rng.bit_generator.state == result["resumed_rng"]
+    assert module_digest(trainer.policy) == result["resumed"][-1][2]
     whole = TokenCache.load(run / TOKENS)
     single = TokenCache.build(copy.deepcopy(trainer.tokenizer).eval(), trainer.data)
     for ours, theirs in zip(whole.tokens, single.tokens):
         assert torch.equal(ours, theirs)
     assert torch.equal(whole.sample_latents, single.sample_latents)
     trainer.run(resume=True)
-    assert [s[:2] for s in recorder.steps] == [("main", STEPS["main"] + 1), ("main", STEPS["main"] + 2)]
-    assert trainer.state.samples == result["samples"] + 2 * 8
-    assert trainer.state.weight_average.count == STEPS["main"] + 2
+    assert [s[:2] for s in recorder.steps] == [("main", main + 1), ("main", main + 2)]
+    assert trainer.state.samples == result["resumed_samples"] + 2 * 8
+    assert trainer.state.weight_average.count == main + 2
 
 
 def test_world_size_one_is_the_single_process_run(demos, tmp_path, monkeypatch):
@@ -143,3 +160,22 @@ def test_parts_split_the_episodes_and_their_caches_join_to_the_whole(demos):
         episode_range(6, 0, 7)
     with pytest.raises(ValueError, match=r"are part \(0, 4\) .*, but this process is rank 0 of 1"):
         Trainer(parts[0], os.devnull, _config(), progress=False)
+
+
+def _command_worker(rank: int, world_size: int, port: int, queue, demos: str, root: str) -> None:
+    join_as_rank(rank, world_size, port, root)
+    from sb3_worldvln.cli import main
+
+    queue.put((rank, main(["sft", "--out", "run", "--demos", demos, "--episodes", "4", "--n-envs", "2", "--height",
+                           "32", "--width", "32", "--preset", "tiny", "--minutes", "0.02", "--min-main-steps", "2",
+                           "--final-eval", "0", "--no-teacher"])))
+
+
+def test_the_sft_command_under_torchrun_collects_once_and_writes_on_rank_0(tmp_path):
+    demos = tmp_path / "demos"  # not there yet: rank 0 collects it while rank 1 waits, then both read it
+    assert run_ranks(_command_worker, 2, str(demos), str(tmp_path)) == {0: 0, 1: 0}
+    assert files_under(tmp_path / "rank1") == []
+    report = json.loads((tmp_path / "rank0" / "run" / "history.json").read_text())
+    assert report["world_size"] == 2 and report["demonstrations"]["episodes"] == 4
+    assert report["phases"]["main"]["steps"] >= 2
+    assert json.loads((demos / "manifest.json").read_text())["complete"]

@@ -173,8 +173,9 @@ class Trainer:
         self.state = TrainState(rng=np.random.default_rng(config.seed))
         hooks = default_hooks(self.progress) if hooks is None else hooks
         self.hooks = [hook for hook in hooks if ctx.is_main or not hook.output_only]
-        # Every rank's (samples, labelled samples): each draws every rank's batch from the shared generator.
-        self.part_sizes = all_gather_objects((len(data), len(data.labelled)), ctx)
+        # Every rank's (samples, labelled samples, episodes): each draws every rank's batch from the shared
+        # generator.
+        self.part_sizes = all_gather_objects((len(data), len(data.labelled), len(data.episode_ids)), ctx)
         self.cache: TokenCache | None = None  # of this rank's part
         self.run_cache: TokenCache | None = None  # of every rank's, on rank 0 as the cache phase ends
         self.perturbed_rows: torch.Tensor | None = None  # (N_lat,) bool, set with the cache
@@ -508,11 +509,11 @@ class Trainer:
         state = self.state
         phases = {name: asdict(stats) for name, stats in state.phase_stats.items()}
         main = phases.get("main", {})
+        samples, labelled, episodes = (int(sum(column)) for column in zip(*self.part_sizes))
         return {
             "config": asdict(self.config),
             "env_config": self.data.env_config,
-            "demonstrations": {"episodes": int(len(self.data.episode_ids)), "samples": len(self.data),
-                               "labelled": int(len(self.data.labelled))},
+            "demonstrations": {"episodes": episodes, "samples": samples, "labelled": labelled},  # every rank's
             "phases": phases,
             "world_size": self.ctx.world_size,
             "main_samples_per_s": (main.get("steps", 0) * self.config.batch_size * self.ctx.world_size

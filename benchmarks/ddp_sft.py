@@ -1,0 +1,129 @@
+"""Stage-1 main-phase samples/s at world sizes 1 and 2 (torch.distributed, gloo, one thread per rank),
+side by side in one run::
+
+    OMP_NUM_THREADS=1 python benchmarks/ddp_sft.py --presets tiny,small \\
+        --json benchmarks/results/ddp_sft/cpu_2core.json
+
+Oracle demonstrations are collected once (``--episodes`` at ``--height`` x ``--width``). For each preset and
+world size, every rank (a spawned process with torchrun's variables on loopback) runs the stage-1
+:class:`~sb3_worldvln.sft.train.Trainer` on its part of them: no tokenizer steps (the main phase's cost
+does not depend on its weights), no teacher, the token cache, then ``--warmup`` + ``--steps`` main steps of
+``--batch-size`` samples per rank. A step's seconds are rank 0's, which every rank runs on (the gradient
+all-reduce included); samples/s count every rank's samples of the timed steps. The gradient all-reduce of
+the main phase's parameters is then timed alone (``--reps`` times).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import statistics
+import tempfile
+import time
+from typing import Any
+
+import torch
+import torch.multiprocessing as mp
+from ddp_grpo import _free_port
+
+from sb3_worldvln.bench.common import positive_int, print_table, write_json
+from sb3_worldvln.model.config import PRESETS
+from sb3_worldvln.sft.hooks import Hook
+
+
+class StepSeconds(Hook):
+    """The (agreed) seconds of every main step."""
+
+    def __init__(self) -> None:
+        self.seconds: list[float] = []
+
+    def on_step(self, trainer, scalars, seconds) -> None:
+        if trainer.state.phase == "main":
+            self.seconds.append(seconds)
+
+
+def _worker(rank: int, world_size: int, port: int, args: argparse.Namespace, preset: str, demos: str,
+            queue) -> None:
+    os.environ.update(RANK=str(rank), WORLD_SIZE=str(world_size), LOCAL_RANK=str(rank),
+                      MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port))
+    torch.set_num_threads(1)
+    from sb3_worldvln.distributed import all_reduce_gradients, init_distributed, shutdown
+    from sb3_worldvln.sft.data import DemoData
+    from sb3_worldvln.sft.train import SFTConfig, Trainer
+
+    ctx = init_distributed("cpu")
+    try:
+        config = SFTConfig(preset=preset, minutes=24 * 60, teacher=False, batch_size=args.batch_size,
+                           max_steps=dict(tokenizer=0, main=args.warmup + args.steps), final_eval_episodes=0,
+                           seed=args.seed)
+        timer = StepSeconds()
+        with tempfile.TemporaryDirectory() as out:
+            trainer = Trainer(DemoData(demos, part=(ctx.rank, ctx.world_size)), out, config, progress=False,
+                              hooks=[timer], ctx=ctx)
+            trainer.run()
+        params = trainer.optimizer("main").param_groups[0]["params"]
+        start = time.perf_counter()
+        for _ in range(args.reps):
+            all_reduce_gradients(params, ctx, weight=args.batch_size)
+        reduce_ms = 1e3 * (time.perf_counter() - start) / args.reps
+        timed = timer.seconds[args.warmup:]
+        queue.put((rank, {"seconds": timed, "allreduce_ms": reduce_ms if ctx.active else 0.0,
+                          "parameters": sum(p.numel() for p in params),
+                          "cache_seconds": trainer.state.phase_stats["cache"].seconds}))
+    finally:
+        shutdown()
+
+
+def measure(args: argparse.Namespace, preset: str, world_size: int, demos: str) -> dict[str, Any]:
+    """One world size: the main phase's step time (rank 0's clock) and samples/s of all ranks."""
+    queue = mp.get_context("spawn").SimpleQueue()
+    mp.start_processes(_worker, args=(world_size, _free_port(), args, preset, demos, queue), nprocs=world_size,
+                       start_method="spawn")
+    ranks = dict(queue.get() for _ in range(world_size))
+    seconds = ranks[0]["seconds"]
+    samples = args.batch_size * world_size
+    return {"preset": preset, "world_size": world_size, "step_ms_median": 1e3 * statistics.median(seconds),
+            "samples_per_s": samples * len(seconds) / sum(seconds),
+            "samples_per_s_per_rank": args.batch_size * len(seconds) / sum(seconds),
+            "allreduce_ms": ranks[0]["allreduce_ms"], "allreduce_bytes": 4 * ranks[0]["parameters"],
+            "cache_seconds": ranks[0]["cache_seconds"]}
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--presets", default="tiny,small")
+    parser.add_argument("--episodes", type=positive_int, default=16, help="demonstration episodes (all ranks)")
+    parser.add_argument("--height", type=positive_int, default=64)
+    parser.add_argument("--width", type=positive_int, default=64)
+    parser.add_argument("--batch-size", type=positive_int, default=32, help="samples per step per rank")
+    parser.add_argument("--warmup", type=positive_int, default=3, help="main steps not timed")
+    parser.add_argument("--steps", type=positive_int, default=20, help="timed main steps")
+    parser.add_argument("--reps", type=positive_int, default=20, help="timed all-reduces alone")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--json", default=None)
+    args = parser.parse_args()
+    timed = [p for p in args.presets.split(",") if p]
+    unknown = sorted(set(timed) - set(PRESETS))
+    if unknown:
+        parser.error(f"--presets {unknown} are not presets; valid: {sorted(PRESETS)}")
+    from sb3_worldvln.sft.demos import collect_demonstrations
+
+    load_before = os.getloadavg()  # the machine is shared: the load says how contended the cores were
+    with tempfile.TemporaryDirectory() as demos:
+        collect_demonstrations("uavflow", demos, args.episodes, n_envs=8, seed=args.seed, progress=False,
+                               height=args.height, width=args.width)
+        measured = [measure(args, preset, world_size, demos) for preset in timed for world_size in (1, 2)]
+    load_after = os.getloadavg()
+    print_table(measured, ["preset", "world_size", "step_ms_median", "samples_per_s", "samples_per_s_per_rank",
+                           "allreduce_ms", "allreduce_bytes"])
+    setup = {k: v for k, v in vars(args).items() if k != "json"}
+    write_json(args.json, [{"setup": {**setup, "cpu": platform.processor() or platform.machine(),
+                                      "cores": os.cpu_count(), "torch": torch.__version__,
+                                      "load_average_1_5_15_before": load_before,
+                                      "load_average_1_5_15_after": load_after}}, *measured])
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
