@@ -10,7 +10,8 @@ world size, every rank (a spawned process with torchrun's variables on loopback)
 does not depend on its weights), no teacher, the token cache, then ``--warmup`` + ``--steps`` main steps of
 ``--batch-size`` samples per rank. A step's seconds are rank 0's, which every rank runs on (the gradient
 all-reduce included); samples/s count every rank's samples of the timed steps. The gradient all-reduce of
-the main phase's parameters is then timed alone (``--reps`` times).
+the main phase's parameters is then timed alone (``--reps`` times). Every (preset, world size) runs
+``--repeats`` times, interleaved, and reports its best and median samples/s (the machine may be shared).
 """
 
 from __future__ import annotations
@@ -90,6 +91,17 @@ def measure(args: argparse.Namespace, preset: str, world_size: int, demos: str) 
             "cache_seconds": ranks[0]["cache_seconds"]}
 
 
+def summary(runs: list[dict[str, Any]]) -> dict[str, Any]:
+    """The repeats of one preset and world size: best and median samples/s, median step and all-reduce."""
+    rates = [r["samples_per_s"] for r in runs]
+    return {"preset": runs[0]["preset"], "world_size": runs[0]["world_size"],
+            "step_ms_median": statistics.median(r["step_ms_median"] for r in runs),
+            "samples_per_s_best": max(rates), "samples_per_s_median": statistics.median(rates),
+            "samples_per_s_per_rank_median": statistics.median(rates) / runs[0]["world_size"],
+            "allreduce_ms": statistics.median(r["allreduce_ms"] for r in runs),
+            "allreduce_bytes": runs[0]["allreduce_bytes"], "runs": runs}
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--presets", default="tiny,small")
@@ -100,6 +112,7 @@ def main() -> int:
     parser.add_argument("--warmup", type=positive_int, default=3, help="main steps not timed")
     parser.add_argument("--steps", type=positive_int, default=20, help="timed main steps")
     parser.add_argument("--reps", type=positive_int, default=20, help="timed all-reduces alone")
+    parser.add_argument("--repeats", type=positive_int, default=3, help="runs of each preset and world size")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--json", default=None)
     args = parser.parse_args()
@@ -113,10 +126,13 @@ def main() -> int:
     with tempfile.TemporaryDirectory() as demos:
         collect_demonstrations("uavflow", demos, args.episodes, n_envs=8, seed=args.seed, progress=False,
                                height=args.height, width=args.width)
-        measured = [measure(args, preset, world_size, demos) for preset in timed for world_size in (1, 2)]
+        runs = [measure(args, preset, world_size, demos) for _ in range(args.repeats) for preset in timed
+                for world_size in (1, 2)]
     load_after = os.getloadavg()
-    print_table(measured, ["preset", "world_size", "step_ms_median", "samples_per_s", "samples_per_s_per_rank",
-                           "allreduce_ms", "allreduce_bytes"])
+    measured = [summary([r for r in runs if (r["preset"], r["world_size"]) == (preset, world_size)])
+                for preset in timed for world_size in (1, 2)]
+    print_table(measured, ["preset", "world_size", "step_ms_median", "samples_per_s_best", "samples_per_s_median",
+                           "samples_per_s_per_rank_median", "allreduce_ms", "allreduce_bytes"])
     setup = {k: v for k, v in vars(args).items() if k != "json"}
     write_json(args.json, [{"setup": {**setup, "cpu": platform.processor() or platform.machine(),
                                       "cores": os.cpu_count(), "torch": torch.__version__,
