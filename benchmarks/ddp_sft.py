@@ -91,6 +91,15 @@ def measure(args: argparse.Namespace, preset: str, world_size: int, demos: str) 
             "cache_seconds": ranks[0]["cache_seconds"]}
 
 
+def preset_list(text: str) -> list[str]:
+    """``--presets``: comma-separated names of model presets."""
+    presets = [p for p in text.split(",") if p]
+    unknown = sorted(set(presets) - set(PRESETS))
+    if unknown:
+        raise argparse.ArgumentTypeError(f"{unknown} are not presets; valid: {sorted(PRESETS)}")
+    return presets
+
+
 def summary(runs: list[dict[str, Any]]) -> dict[str, Any]:
     """The repeats of one preset and world size: best and median samples/s, median step and all-reduce."""
     rates = [r["samples_per_s"] for r in runs]
@@ -104,7 +113,7 @@ def summary(runs: list[dict[str, Any]]) -> dict[str, Any]:
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--presets", default="tiny,small")
+    parser.add_argument("--presets", type=preset_list, default="tiny,small", help="comma-separated presets")
     parser.add_argument("--episodes", type=positive_int, default=16, help="demonstration episodes (all ranks)")
     parser.add_argument("--height", type=positive_int, default=64)
     parser.add_argument("--width", type=positive_int, default=64)
@@ -116,21 +125,17 @@ def main() -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--json", default=None)
     args = parser.parse_args()
-    timed = [p for p in args.presets.split(",") if p]
-    unknown = sorted(set(timed) - set(PRESETS))
-    if unknown:
-        parser.error(f"--presets {unknown} are not presets; valid: {sorted(PRESETS)}")
     from sb3_worldvln.sft.demos import collect_demonstrations
 
     load_before = os.getloadavg()  # the machine is shared: the load says how contended the cores were
     with tempfile.TemporaryDirectory() as demos:
         collect_demonstrations("uavflow", demos, args.episodes, n_envs=8, seed=args.seed, progress=False,
                                height=args.height, width=args.width)
-        runs = [measure(args, preset, world_size, demos) for _ in range(args.repeats) for preset in timed
+        runs = [measure(args, preset, world_size, demos) for _ in range(args.repeats) for preset in args.presets
                 for world_size in (1, 2)]
     load_after = os.getloadavg()
     measured = [summary([r for r in runs if (r["preset"], r["world_size"]) == (preset, world_size)])
-                for preset in timed for world_size in (1, 2)]
+                for preset in args.presets for world_size in (1, 2)]
     print_table(measured, ["preset", "world_size", "step_ms_median", "samples_per_s_best", "samples_per_s_median",
                            "samples_per_s_per_rank_median", "allreduce_ms", "allreduce_bytes"])
     setup = {k: v for k, v in vars(args).items() if k != "json"}

@@ -1,6 +1,7 @@
 """Stage 1 data-parallel on 2 spawned CPU processes (gloo, loopback): the ranks' weights identical after
 every step of every phase (the tokenizer's dead-code restart at step 25 included), each rank on its own
-part of the demonstrations, rank 0 the only writer, a resume of its run at world size 1; and world size 1
+part of the demonstrations, rank 0 the only writer, resumes at world sizes 2 and 1, the command under torchrun,
+the ranks waiting for rank 0 released when it fails; and world size 1
 the single-process run, bit for bit."""
 
 import copy
@@ -179,3 +180,25 @@ def test_the_sft_command_under_torchrun_collects_once_and_writes_on_rank_0(tmp_p
     assert report["world_size"] == 2 and report["demonstrations"]["episodes"] == 4
     assert report["phases"]["main"]["steps"] >= 2
     assert json.loads((demos / "manifest.json").read_text())["complete"]
+
+
+def _failing_first_worker(rank: int, world_size: int, port: int, queue, root: str) -> None:
+    join_as_rank(rank, world_size, port, root)
+    from sb3_worldvln.distributed import init_distributed, main_process_first, shutdown
+
+    ctx = init_distributed("cpu", timeout_s=60)
+    try:
+        with main_process_first(ctx):
+            if ctx.is_main:
+                raise ValueError("the collection failed")
+        queue.put((rank, "entered"))
+    except (ValueError, RuntimeError) as error:
+        queue.put((rank, str(error)))
+    finally:
+        shutdown()
+
+
+def test_the_ranks_waiting_for_rank_0_fail_at_once_when_it_fails(tmp_path):
+    results = run_ranks(_failing_first_worker, 2, str(tmp_path))
+    assert results == {0: "the collection failed",
+                       1: "rank 1: rank 0 failed in the work this rank waits for (see its error)"}

@@ -62,8 +62,8 @@ class TrainState:
 
     :param phase: the phase running (one of :data:`~sb3_worldvln.sft.config.PHASES`, or ``"done"``).
     :param step, elapsed: steps and training seconds of ``phase`` so far.
-    :param total_steps, samples, train_seconds: steps, samples and training seconds of all phases
-        (evaluation excluded): the clock of snapshots, averaging and the logs.
+    :param total_steps, samples, train_seconds: steps, samples (every data-parallel rank's) and training
+        seconds of all phases (evaluation excluded): the clock of snapshots, averaging and the logs.
     :param phase_stats: the finished phases' steps and seconds.
     :param loss_ema: per phase, per loss name its smoothed value (:func:`smoothed_loss`).
     :param history: the evaluation records, oldest first.

@@ -216,8 +216,10 @@ class Trainer:
         return self.model
 
     def _loop(self, phase: str, step_fn: Callable[[], dict[str, float]], samples_per_step: int) -> None:
-        """Run ``step_fn() -> dict of floats`` until the phase's time or step budget is spent."""
+        """Run ``step_fn() -> dict of floats`` until the phase's time or step budget is spent;
+        ``samples_per_step``: one rank's batch."""
         state = self.state
+        samples_per_step *= self.ctx.world_size  # every rank's: the counters, logs and report are the run's
         cache_seconds = state.phase_stats["cache"].seconds if "cache" in state.phase_stats else 0.0
         budget = PhaseBudget.of(self.config, phase, state.step, cache_seconds, samples_per_step)
         if not budget.runs(state.step):
@@ -232,7 +234,7 @@ class Trainer:
             seconds = time.perf_counter() - t0
             if self.ctx.active:
                 scalars, seconds = self._agree(scalars, seconds)
-            state.record_step(scalars, seconds, samples_per_step * self.ctx.world_size)
+            state.record_step(scalars, seconds, samples_per_step)
             self._call("on_step", scalars, seconds)
         self._call("on_loop_end")
 
@@ -359,7 +361,7 @@ class Trainer:
         """Random sample indices of this rank's part: of labelled samples (the default; see
         :class:`DemoData`), or of all (the tokenizer learns to encode every frame, perturbed ones included).
         Every rank draws every rank's indices in rank order and keeps its own, so the generator's state is
-        the same on every rank (a checkpoint's resumes at any world size)."""
+        the same on every rank and the one a checkpoint holds serves a resume at any world size."""
         n = n or self.config.batch_size
         draws = [self.state.rng.integers(0, sizes[1] if labelled else sizes[0], n) for sizes in self.part_sizes]
         index = draws[self.ctx.rank]
