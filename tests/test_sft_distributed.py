@@ -1,8 +1,8 @@
 """Stage 1 data-parallel on 2 spawned CPU processes (gloo, loopback): the ranks' weights identical after
 every step of every phase (the tokenizer's dead-code restart at step 25 included), each rank on its own
-part of the demonstrations, rank 0 the only writer, resumes at world sizes 2 and 1, the command under torchrun,
-the ranks waiting for rank 0 released when it fails; and world size 1
-the single-process run, bit for bit."""
+part of the demonstrations, rank 0 the only writer, resumes at world sizes 2 and 1, the command under
+torchrun, the ranks waiting for rank 0 released when it fails; and world size 1 the single-process run,
+bit for bit."""
 
 import copy
 import json
