@@ -18,7 +18,7 @@ from sb3_worldvln.errors import UsageError
 # command name -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("sb3_worldvln.experiments.demo", "the main job: end-to-end demo on the embedded simulator"),
-    "bench": ("sb3_worldvln.bench", "benchmarks: render, env, policy, grpo, highway, mavlink, ray, ddp, gpu"),
+    "bench": ("sb3_worldvln.bench", "benchmarks: render, env, policy, grpo, highway, mavlink, ray, ddp, ddp-sft, gpu"),
     "sft": ("sb3_worldvln.commands.sft", "stage 1: oracle demonstrations, then supervised training to an SB3 zip"),
     "compare": ("sb3_worldvln.experiments.compare",
                 "WorldVLN vs direct mapping vs PPO at equal env-step budgets, with a report"),

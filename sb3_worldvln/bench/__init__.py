@@ -17,6 +17,7 @@ BENCHMARKS: dict[str, tuple[str, str]] = {
     "mavlink": ("sb3_worldvln.bench.mavlink", "MAVLink reaction times on loopback: reset, link loss, e-stop, fence"),
     "ray": ("sb3_worldvln.bench.ray_rollout", "GRPO rollout segments/s in-process vs RayVecEnv actors (ray extra)"),
     "ddp": ("sb3_worldvln.bench.ddp", "GRPO updates at world sizes 1 and 2, and the all-reduce scaling model"),
+    "ddp-sft": ("sb3_worldvln.bench.ddp_sft", "stage-1 main-phase samples/s at world sizes 1 and 2"),
     "gpu": ("sb3_worldvln.bench.gpu", "small/base stage-1 samples/s and GRPO segments/s on a CUDA GPU"),
 }
 

@@ -4,9 +4,13 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
+import platform
+import socket
 import time
 from collections.abc import Callable, Sequence
 
+from sb3_worldvln.errors import UsageError
 from sb3_worldvln.io import atomic_write_text
 
 
@@ -65,3 +69,33 @@ def _fmt(value) -> str:
     if isinstance(value, (list, tuple)):
         return "x".join(str(v) for v in value)
     return str(value)
+
+
+def preset_names(text: str) -> list[str]:
+    """``--presets``: comma-separated model preset names.
+
+    :raises UsageError: a name that is not a preset (one line naming the valid ones).
+    """
+    from sb3_worldvln.model.config import PRESETS
+
+    presets = [p for p in text.split(",") if p]
+    unknown = sorted(set(presets) - set(PRESETS))
+    if unknown or not presets:
+        raise UsageError(f"--presets {unknown or text!r} are not presets; valid: {sorted(PRESETS)}")
+    return presets
+
+
+def free_loopback_port() -> int:
+    """A TCP port on 127.0.0.1 free now (for a spawned process group's rendezvous)."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def machine_setup(load_before: tuple[float, float, float]) -> dict:
+    """What a distributed benchmark records about the machine: CPU, cores, torch, and the load average
+    before and after (the machine may be shared: the load says how contended its cores were)."""
+    import torch
+
+    return {"cpu": platform.processor() or platform.machine(), "cores": os.cpu_count(), "torch": torch.__version__,
+            "load_average_1_5_15_before": load_before, "load_average_1_5_15_after": os.getloadavg()}

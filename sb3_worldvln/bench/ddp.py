@@ -19,23 +19,22 @@ from __future__ import annotations
 
 import argparse
 import os
-import platform
-import socket
 import time
 from typing import Any
 
-from sb3_worldvln.bench.common import positive_int, print_table, write_json
+from sb3_worldvln.bench.common import (
+    free_loopback_port,
+    machine_setup,
+    positive_int,
+    preset_names,
+    print_table,
+    write_json,
+)
 from sb3_worldvln.errors import UsageError
 
 # The options of this benchmark, recorded as the report's setup (the parent's own entries are not).
 SETUP = ("presets", "n_envs", "group_size", "n_steps", "n_epochs", "updates", "reps", "height", "width", "workers",
          "gbit", "seed")
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _grpo(args: argparse.Namespace, preset: str, seed: int):
@@ -85,7 +84,7 @@ def measure(args: argparse.Namespace, preset: str, world_size: int) -> dict[str,
 
     context = mp.get_context("spawn")
     queue = context.SimpleQueue()
-    mp.start_processes(_worker, args=(world_size, _free_port(), args, preset, queue), nprocs=world_size,
+    mp.start_processes(_worker, args=(world_size, free_loopback_port(), args, preset, queue), nprocs=world_size,
                        start_method="spawn")
     ranks = dict(queue.get() for _ in range(world_size))
     step_ms = max(r["step_ms"] for r in ranks.values())  # the ranks step together; the slowest sets the pace
@@ -132,21 +131,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    import torch as th
-
     from sb3_worldvln.model.config import PRESETS
 
-    timed = [p for p in args.presets.split(",") if p]
-    unknown = sorted(set(timed) - set(PRESETS))
-    if unknown:
-        raise UsageError(f"--presets {unknown} are not presets; valid: {sorted(PRESETS)}")
+    timed = preset_names(args.presets)
     if not all(n.strip().isdigit() and int(n) >= 1 for n in args.workers.split(",")):
         raise UsageError(f"--workers {args.workers!r} is not comma-separated integers >= 1 (e.g. 8,64)")
     workers = [int(n) for n in args.workers.split(",")]
 
-    load_before = os.getloadavg()  # the machine is shared: the load says how contended the cores were
+    load_before = os.getloadavg()
     measured = [measure(args, preset, world_size) for preset in timed for world_size in (1, 2)]
-    load_after = os.getloadavg()
+    setup = {**{k: getattr(args, k) for k in SETUP}, **machine_setup(load_before)}
     print_table(measured, ["preset", "world_size", "step_ms", "optimizer_steps_per_s", "trained_segments_per_s",
                            "allreduce_ms"])
     single = {r["preset"]: r["step_ms"] for r in measured if r["world_size"] == 1}
@@ -154,10 +148,5 @@ def run(args: argparse.Namespace) -> int:
                                                  args.gbit)} for preset in PRESETS]
     print_table(model, ["preset", "trainable_parameters", "allreduce_bytes",
                         *(f"{k}_{n}" for n in workers for k in ("ring_allreduce_ms", "efficiency"))])
-    setup = {k: getattr(args, k) for k in SETUP}
-    write_json(args.json, [{"setup": {**setup, "cpu": platform.processor() or platform.machine(),
-                                      "cores": os.cpu_count(), "torch": th.__version__,
-                                      "load_average_1_5_15_before": load_before,
-                                      "load_average_1_5_15_after": load_after}},
-                           *measured, *model])
+    write_json(args.json, [{"setup": setup}, *measured, *model])
     return 0

@@ -29,3 +29,17 @@ def test_ddp_bench_times_world_sizes_1_and_2_and_models_every_preset(tmp_path, o
 def test_ddp_bench_unknown_preset_is_one_line(capsys):
     assert main(["bench", "ddp", "--presets", "tiny,huge"]) == 2
     assert "--presets ['huge'] are not presets" in capsys.readouterr().err
+
+
+@pytest.mark.timeout(180)  # demonstrations, then two spawned ranks per preset import torch and build stage 1
+def test_ddp_sft_bench_times_world_sizes_1_and_2(tmp_path, one_thread):
+    out = tmp_path / "ddp_sft.json"
+    assert main(["bench", "ddp-sft", "--presets", "tiny", "--episodes", "4", "--height", "32", "--width", "32",
+                 "--batch-size", "4", "--warmup", "1", "--steps", "2", "--reps", "1", "--repeats", "1",
+                 "--json", str(out)]) == 0
+    setup, *measured = json.loads(out.read_text())
+    assert setup["setup"]["presets"] == "tiny" and "json" not in setup["setup"] and setup["setup"]["cores"] >= 1
+    assert [(r["preset"], r["world_size"]) for r in measured] == [("tiny", 1), ("tiny", 2)]
+    assert all(r["samples_per_s_best"] > 0 and r["step_ms_median"] > 0 for r in measured)
+    assert measured[0]["allreduce_ms"] == 0.0 and measured[1]["allreduce_ms"] > 0
+    assert measured[1]["allreduce_bytes"] > 0

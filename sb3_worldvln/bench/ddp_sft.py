@@ -1,7 +1,7 @@
-"""Stage-1 main-phase samples/s at world sizes 1 and 2 (torch.distributed, gloo, one thread per rank),
-side by side in one run::
+"""``sb3-worldvln bench ddp-sft``: stage-1 main-phase samples/s at world sizes 1 and 2 (torch.distributed,
+gloo, one thread per rank), side by side in one run::
 
-    OMP_NUM_THREADS=1 python benchmarks/ddp_sft.py --presets tiny,small \\
+    OMP_NUM_THREADS=1 sb3-worldvln bench ddp-sft --presets tiny,small \\
         --json benchmarks/results/ddp_sft/cpu_2core.json
 
 Oracle demonstrations are collected once (``--episodes`` at ``--height`` x ``--width``). For each preset and
@@ -18,36 +18,45 @@ from __future__ import annotations
 
 import argparse
 import os
-import platform
 import statistics
 import tempfile
 import time
 from typing import Any
 
-import torch
-import torch.multiprocessing as mp
-from ddp_grpo import _free_port
+from sb3_worldvln.bench.common import (
+    free_loopback_port,
+    machine_setup,
+    positive_int,
+    preset_names,
+    print_table,
+    write_json,
+)
 
-from sb3_worldvln.bench.common import positive_int, print_table, write_json
-from sb3_worldvln.model.config import PRESETS
-from sb3_worldvln.sft.hooks import Hook
+# The options of this benchmark, recorded as the report's setup (the parent's own entries are not).
+SETUP = ("presets", "episodes", "height", "width", "batch_size", "warmup", "steps", "reps", "repeats", "seed")
 
 
-class StepSeconds(Hook):
-    """The (agreed) seconds of every main step."""
+def _step_seconds_hook():
+    """A stage-1 hook that records the (agreed) seconds of every main step in ``.seconds``."""
+    from sb3_worldvln.sft.hooks import Hook
 
-    def __init__(self) -> None:
-        self.seconds: list[float] = []
+    class StepSeconds(Hook):
+        def __init__(self) -> None:
+            self.seconds: list[float] = []
 
-    def on_step(self, trainer, scalars, seconds) -> None:
-        if trainer.state.phase == "main":
-            self.seconds.append(seconds)
+        def on_step(self, trainer, scalars, seconds) -> None:
+            if trainer.state.phase == "main":
+                self.seconds.append(seconds)
+
+    return StepSeconds()
 
 
 def _worker(rank: int, world_size: int, port: int, args: argparse.Namespace, preset: str, demos: str,
             queue) -> None:
     os.environ.update(RANK=str(rank), WORLD_SIZE=str(world_size), LOCAL_RANK=str(rank),
                       MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port))
+    import torch
+
     torch.set_num_threads(1)
     from sb3_worldvln.distributed import all_reduce_gradients, init_distributed, shutdown
     from sb3_worldvln.sft.data import DemoData
@@ -58,7 +67,7 @@ def _worker(rank: int, world_size: int, port: int, args: argparse.Namespace, pre
         config = SFTConfig(preset=preset, minutes=24 * 60, teacher=False, batch_size=args.batch_size,
                            max_steps=dict(tokenizer=0, main=args.warmup + args.steps), final_eval_episodes=0,
                            seed=args.seed)
-        timer = StepSeconds()
+        timer = _step_seconds_hook()
         with tempfile.TemporaryDirectory() as out:
             trainer = Trainer(DemoData(demos, part=(ctx.rank, ctx.world_size)), out, config, progress=False,
                               hooks=[timer], ctx=ctx)
@@ -78,9 +87,11 @@ def _worker(rank: int, world_size: int, port: int, args: argparse.Namespace, pre
 
 def measure(args: argparse.Namespace, preset: str, world_size: int, demos: str) -> dict[str, Any]:
     """One world size: the main phase's step time (rank 0's clock) and samples/s of all ranks."""
+    import torch.multiprocessing as mp
+
     queue = mp.get_context("spawn").SimpleQueue()
-    mp.start_processes(_worker, args=(world_size, _free_port(), args, preset, demos, queue), nprocs=world_size,
-                       start_method="spawn")
+    mp.start_processes(_worker, args=(world_size, free_loopback_port(), args, preset, demos, queue),
+                       nprocs=world_size, start_method="spawn")
     ranks = dict(queue.get() for _ in range(world_size))
     seconds = ranks[0]["seconds"]
     samples = args.batch_size * world_size
@@ -89,15 +100,6 @@ def measure(args: argparse.Namespace, preset: str, world_size: int, demos: str) 
             "samples_per_s_per_rank": args.batch_size * len(seconds) / sum(seconds),
             "allreduce_ms": ranks[0]["allreduce_ms"], "allreduce_bytes": 4 * ranks[0]["parameters"],
             "cache_seconds": ranks[0]["cache_seconds"]}
-
-
-def preset_list(text: str) -> list[str]:
-    """``--presets``: comma-separated names of model presets."""
-    presets = [p for p in text.split(",") if p]
-    unknown = sorted(set(presets) - set(PRESETS))
-    if unknown:
-        raise argparse.ArgumentTypeError(f"{unknown} are not presets; valid: {sorted(PRESETS)}")
-    return presets
 
 
 def summary(runs: list[dict[str, Any]]) -> dict[str, Any]:
@@ -111,9 +113,8 @@ def summary(runs: list[dict[str, Any]]) -> dict[str, Any]:
             "allreduce_bytes": runs[0]["allreduce_bytes"], "runs": runs}
 
 
-def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--presets", type=preset_list, default="tiny,small", help="comma-separated presets")
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--presets", default="tiny,small", help="comma-separated presets")
     parser.add_argument("--episodes", type=positive_int, default=16, help="demonstration episodes (all ranks)")
     parser.add_argument("--height", type=positive_int, default=64)
     parser.add_argument("--width", type=positive_int, default=64)
@@ -123,28 +124,22 @@ def main() -> int:
     parser.add_argument("--reps", type=positive_int, default=20, help="timed all-reduces alone")
     parser.add_argument("--repeats", type=positive_int, default=3, help="runs of each preset and world size")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--json", default=None)
-    args = parser.parse_args()
+
+
+def run(args: argparse.Namespace) -> int:
     from sb3_worldvln.sft.demos import collect_demonstrations
 
-    load_before = os.getloadavg()  # the machine is shared: the load says how contended the cores were
+    presets = preset_names(args.presets)
+    load_before = os.getloadavg()
     with tempfile.TemporaryDirectory() as demos:
         collect_demonstrations("uavflow", demos, args.episodes, n_envs=8, seed=args.seed, progress=False,
                                height=args.height, width=args.width)
-        runs = [measure(args, preset, world_size, demos) for _ in range(args.repeats) for preset in args.presets
+        runs = [measure(args, preset, world_size, demos) for _ in range(args.repeats) for preset in presets
                 for world_size in (1, 2)]
-    load_after = os.getloadavg()
+    setup = {**{k: getattr(args, k) for k in SETUP}, **machine_setup(load_before)}
     measured = [summary([r for r in runs if (r["preset"], r["world_size"]) == (preset, world_size)])
-                for preset in args.presets for world_size in (1, 2)]
+                for preset in presets for world_size in (1, 2)]
     print_table(measured, ["preset", "world_size", "step_ms_median", "samples_per_s_best", "samples_per_s_median",
                            "samples_per_s_per_rank_median", "allreduce_ms", "allreduce_bytes"])
-    setup = {k: v for k, v in vars(args).items() if k != "json"}
-    write_json(args.json, [{"setup": {**setup, "cpu": platform.processor() or platform.machine(),
-                                      "cores": os.cpu_count(), "torch": torch.__version__,
-                                      "load_average_1_5_15_before": load_before,
-                                      "load_average_1_5_15_after": load_after}}, *measured])
+    write_json(args.json, [{"setup": setup}, *measured])
     return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())
