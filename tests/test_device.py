@@ -179,12 +179,7 @@ def _main_batch(policy, batch: int = 2):
                      frames=frames[:, :1 + config.context_frames] if config.frame_stem_downsample else None)
 
 
-@pytest.mark.parametrize("overrides", [
-    {},
-    pytest.param(dict(direct_mapping=True), marks=pytest.mark.xfail(
-        strict=True, reason="sft/losses.py MainObjective.forward: torch.zeros(()) without device= (L_wm of "
-                            "direct mapping); make it torch.zeros((), device=batch.instruction.device)")),
-])
+@pytest.mark.parametrize("overrides", [{}, dict(direct_mapping=True)])
 def test_stage1_main_step_makes_no_tensor_without_a_device(overrides):
     from sb3_worldvln.sft import SFTConfig
     from sb3_worldvln.sft.losses import MainObjective
@@ -222,6 +217,71 @@ def test_stage1_tokenizer_teacher_and_alignment_steps_make_no_tensor_without_a_d
         alignment_loss(tokens, teacher.embed(clips).detach()).backward()
     assert int(quantizer.usage_updates) == quantizer.RESTART_EVERY
     assert not audit.strays, f"tensors made without device=: {dict(audit.strays)}"
+
+
+@pytest.fixture(scope="module")
+def demos(tmp_path_factory):
+    """Six 32x32 demonstration episodes, some segments perturbed (so L_wm skips clips)."""
+    from sb3_worldvln.sft import collect_demonstrations
+
+    path = tmp_path_factory.mktemp("demos")
+    collect_demonstrations("uavflow", path, 6, n_envs=3, progress=False, noise_prob=0.3, height=32, width=32)
+    return path
+
+
+def _stage1(demos, out, **overrides):
+    """A stage-1 trainer of the tiny preset with every phase and loss on, a few steps each, on the CPU."""
+    from sb3_worldvln.sft import DemoData, SFTConfig, Trainer
+
+    config = dict(preset="tiny", minutes=30, batch_size=4, tokenizer_batch_size=2, teacher=True,
+                  decoder_latents="both", goal_weight=0.5, language_weight=0.5, device="cpu",
+                  model_overrides={"frame_stem_downsample": 8},
+                  max_steps=dict(tokenizer=2, teacher=1, align=1, main=2), eval_every_minutes=1e-9, eval_episodes=1,
+                  final_eval_episodes=1)
+    return Trainer(DemoData(demos), out, SFTConfig(**{**config, **overrides}), progress=False)
+
+
+def test_a_whole_stage1_run_makes_no_tensor_without_a_device(demos, tmp_path):
+    trainer = _stage1(demos, tmp_path / "run")
+    quantizer = trainer.tokenizer.quantizer
+    quantizer.usage_updates.fill_(quantizer.RESTART_EVERY - 1)  # the first tokenizer step looks for dead codes
+    with DeviceAudit() as audit:
+        trainer.run()
+    assert int(quantizer.usage_updates) == quantizer.RESTART_EVERY + 1
+    assert {phase: stats.steps for phase, stats in trainer.state.phase_stats.items()} == dict(
+        tokenizer=2, cache=0, teacher=1, align=1, main=2)
+    assert [record["episodes"] for record in trainer.state.history] == [1, 1, 1]  # after each main step, final
+    assert not audit.strays, f"tensors made without device=: {dict(audit.strays)}"
+    devices = {t.device for m in trainer._modules().values() for t in (*m.parameters(), *m.buffers())}
+    assert devices == {torch.device("cpu")} == {trainer.ctx.device}
+
+
+def test_a_checkpoint_a_cuda_run_wrote_resumes_on_the_cpu(demos, tmp_path, monkeypatch):
+    from sb3_worldvln.sft.train import CHECKPOINT
+
+    plain = dict(goal_weight=0.0, language_weight=0.0, model_overrides={}, eval_every_minutes=0.0,
+                 final_eval_episodes=0, average_from_minutes=0, average_every=1)
+    with monkeypatch.context() as patch:  # every tensor written as a CUDA run writes it
+        patch.setattr(torch.serialization, "location_tag", lambda storage: "cuda:0")
+        _stage1(demos, tmp_path, **plain, max_steps=dict(tokenizer=1, teacher=1, align=1, main=1)).run()
+    if not torch.cuda.is_available():
+        with pytest.raises(RuntimeError, match="CUDA"):  # what a load without map_location meets
+            torch.load(tmp_path / CHECKPOINT, weights_only=False)
+    resumed = _stage1(demos, tmp_path, **plain, max_steps=dict(tokenizer=1, teacher=1, align=1, main=2))
+    resumed.run(resume=True)
+    assert resumed.state.phase_stats["main"].steps == 2 and resumed.state.weight_average.count == 2
+    tensors = [*resumed.policy.state_dict().values(), *resumed.state.weight_average.sums.values(),
+               *(v for s in resumed.optimizer("main").state.values() for v in s.values())]
+    assert {t.device.type for t in tensors} == {"cpu"}
+
+
+@NO_CUDA
+def test_sft_cuda_without_cuda_is_one_line_and_exit_2_before_the_demonstrations(tmp_path, capsys):
+    assert cli_main(["sft", "--out", str(tmp_path / "run"), "--episodes", "1", "--device", "cuda"]) == 2
+    out = capsys.readouterr()
+    lines = (out.out + out.err).strip().splitlines()
+    assert len(lines) == 1 and "--device 'cuda': CUDA is not available on this machine" in lines[0], lines
+    assert not (tmp_path / "run").exists()
 
 
 # ------------------------------------------------------------------------------------------ devices

@@ -26,7 +26,7 @@ SFT_FIELDS = (
     "act_weight", "goal_weight", "language_weight", "min_main_steps", "decoder_latents", "predicted_grad",
     "teacher", "tokenizer_keep_best", "tokenizer_from", "eval_every_minutes", "eval_episodes",
     "final_eval_episodes", "checkpoint_minutes", "snapshot_minutes", "average_from_minutes", "average_every",
-    "tokenizer_share", "teacher_share", "align_share", "seed",
+    "tokenizer_share", "teacher_share", "align_share", "seed", "device",
 )
 
 
@@ -80,6 +80,8 @@ def _sft_args():
                                                 "(default: %(default)s)"),
         **{f"{phase}_share": Flag(help=share.format(phase)) for phase in ("tokenizer", "teacher", "align")},
         "seed": Flag(help="seed of training (and of the demonstrations, unless --demo-seed)"),
+        "device": Flag(help="where training runs: auto (CUDA when available), cpu, cuda or cuda:N; under torchrun "
+                            "cuda is GPU LOCAL_RANK (default: %(default)s)"),
     }
     return ConfigArgs(SFTConfig, SFT_FIELDS, flags)
 
@@ -116,6 +118,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from sb3_worldvln.devices import resolve_device
     from sb3_worldvln.distributed import init_distributed, shutdown
     from sb3_worldvln.model.config import make_config
 
@@ -139,7 +142,8 @@ def run(args: argparse.Namespace) -> int:
             tokenizer_weights(config.tokenizer_from, model_config)
         except (OSError, ValueError) as error:
             raise UsageError(f"--tokenizer-from: {error}") from None
-    ctx = init_distributed("cpu")
+    device = resolve_device(config.device)  # one line, before the demonstrations, for CUDA this machine lacks
+    ctx = init_distributed(device)
     try:
         trainer = _train(args, config, ctx)
     finally:

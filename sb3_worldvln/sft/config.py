@@ -83,6 +83,10 @@ class SFTConfig:
     :param average_every: main steps between samples of the weight average.
     :param log_every: steps between tensorboard / progress-bar updates.
     :param seed: torch and batch sampling seed.
+    :param device: where the run trains: ``"auto"`` (CUDA when available, else the CPU), ``"cpu"``,
+        ``"cuda"`` or ``"cuda:N"``; under torchrun a ``"cuda"`` without an index is GPU ``LOCAL_RANK``.
+        ``"auto"`` as SB3's algorithms have it: a machine without CUDA runs on the CPU, bit for bit as
+        before the option existed, and one with CUDA no longer leaves its GPU idle.
     """
 
     preset: str = field(default="small", metadata={"choices": PRESETS})
@@ -119,6 +123,7 @@ class SFTConfig:
     average_every: int = 25
     log_every: int = 10
     seed: int = 0
+    device: str = "auto"
 
     def __post_init__(self) -> None:
         if not self.minutes > 0:

@@ -14,6 +14,7 @@ import os
 import numpy as np
 import torch
 
+from sb3_worldvln.devices import to_device
 from sb3_worldvln.envs.geometry import rotate_xy, to_local
 from sb3_worldvln.envs.tasks import make_episode
 from sb3_worldvln.model.tokenizer import VideoTokenizer
@@ -180,14 +181,17 @@ class TokenCache:
     """
 
     def __init__(self, tokens: list[np.ndarray], latent_start: np.ndarray, sample_latents: np.ndarray) -> None:
-        self.tokens = [torch.as_tensor(t, dtype=torch.long) for t in tokens]
+        # On the host: a large run's cache outgrows GPU memory; a batch's gather goes to the device.
+        self.tokens = [torch.as_tensor(t, dtype=torch.long, device="cpu") for t in tokens]
         self.latent_start = latent_start
-        self.sample_latents = torch.as_tensor(sample_latents, dtype=torch.long)
+        self.sample_latents = torch.as_tensor(sample_latents, dtype=torch.long, device="cpu")
 
     @classmethod
     @torch.no_grad()
-    def build(cls, tokenizer: VideoTokenizer, data: DemoData, progress: bool = False) -> TokenCache:
-        """Encode every video of ``data`` once with the (frozen) ``tokenizer``."""
+    def build(cls, tokenizer: VideoTokenizer, data: DemoData, progress: bool = False,
+              device: torch.device | str = "cpu") -> TokenCache:
+        """Encode every video of ``data`` once with the (frozen) ``tokenizer``, which lives on ``device``
+        (the cache itself is kept on the host)."""
         from tqdm.auto import tqdm
 
         r = tokenizer.config.temporal_downsample
@@ -195,9 +199,9 @@ class TokenCache:
         latent_start, offset = [], 0
         for e in tqdm(range(len(data.video_start)), desc="cache tokens", unit="video", disable=not progress):
             start, n = int(data.video_start[e]), int(data.video_len[e])
-            video = torch.from_numpy(data.frames[start : start + n])[None]
+            video = to_device(data.frames[start : start + n], device)[None]
             for s, ids in enumerate(tokenizer.encode(video)):
-                per_scale[s].append(ids[0].numpy())
+                per_scale[s].append(ids[0].cpu().numpy())
             latent_start.append(offset)
             offset += 1 + (n - 1) // r
         latent_start = np.asarray(latent_start, np.int64)
@@ -239,13 +243,13 @@ class TokenCache:
     def perturbed_rows(self, data: DemoData, k_lat: int) -> torch.Tensor:
         """(N_lat,) bool: which latent frames a perturbed segment rendered. A sample's last ``k_lat``
         rows are its own segment's; the first frame (and the padding that repeats it) never is."""
-        rows = torch.zeros(len(self.tokens[0]), dtype=torch.bool)
+        rows = torch.zeros(len(self.tokens[0]), dtype=torch.bool, device="cpu")
         rows[self.sample_latents[torch.from_numpy(data.perturbed), -k_lat:].reshape(-1)] = True
         return rows
 
     def batch(self, index: np.ndarray) -> list[torch.Tensor]:
         """Per scale (B, T_lat, rows, cols) int64 tokens of samples ``index``."""
-        rows = self.sample_latents[torch.as_tensor(index)]
+        rows = self.sample_latents[torch.as_tensor(index, device="cpu")]
         return [t[rows] for t in self.tokens]
 
 

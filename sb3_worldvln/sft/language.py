@@ -109,8 +109,9 @@ class LanguageHead(nn.Module):
         return sum(terms) / n_categorical + number_loss
 
 
-def demo_language_labels(suite: str, split: str, episode_ids: np.ndarray) -> tuple[torch.Tensor, ...]:
+def demo_language_labels(suite: str, split: str, episode_ids: np.ndarray, device: torch.device | str = "cpu"
+                         ) -> tuple[torch.Tensor, ...]:
     """:func:`episode_labels` of every demonstration episode, rebuilt from the episode ids (the
-    demonstrations store nothing new), stacked: (E, MAX_STEPS, ...) tensors."""
+    demonstrations store nothing new), stacked: (E, MAX_STEPS, ...) tensors on ``device``."""
     rows = [episode_labels(make_episode(suite, split, int(i))) for i in episode_ids]
-    return tuple(torch.from_numpy(np.stack(column)) for column in zip(*rows))
+    return tuple(torch.as_tensor(np.stack(column), device=device) for column in zip(*rows))

@@ -72,7 +72,7 @@ class MainObjective(nn.Module):
         direct = self.extractor.config.direct_mapping
         act_terms = []
         if direct:
-            out = {"wm": torch.zeros(())}
+            out = {"wm": torch.zeros((), device=batch.instruction.device)}
         else:
             # One pass gives L_wm and the world state the decoder reads beside the ground-truth latent.
             forced = world_model.teacher_forced(inputs.text, inputs.text_mask, inputs.state, inputs.tokens,

@@ -130,10 +130,14 @@ class TrainState:
         }
 
     @classmethod
-    def from_checkpoint(cls, saved: dict, optimizer: Callable[[str], torch.optim.Optimizer]) -> TrainState:
+    def from_checkpoint(cls, saved: dict, optimizer: Callable[[str], torch.optim.Optimizer],
+                        device: torch.device | str = "cpu") -> TrainState:
         """The state :meth:`to_checkpoint` saved; restores the process's torch RNG state too.
 
-        :param optimizer: makes a phase's optimizer over its parameters (its saved state is loaded into it).
+        :param optimizer: makes a phase's optimizer over its parameters (its saved state is loaded into it,
+            onto the parameters' device).
+        :param device: where the run's weights live; the weight average's sums are moved there (a checkpoint
+            is read onto the CPU, whatever device wrote it).
         """
         best = saved["best_tokenizer"]
         state = cls(
@@ -150,7 +154,9 @@ class TrainState:
             state.optimizers[name] = optimizer(name)
             state.optimizers[name].load_state_dict(opt_state)
         if saved["weight_average"]:
-            state.weight_average.load_state_dict(saved["weight_average"])
+            average = saved["weight_average"]
+            state.weight_average.load_state_dict({**average, "sums": {name: value.to(device) for name, value
+                                                                      in average["sums"].items()}})
         state.rng.bit_generator.state = saved["rng"]
         torch.set_rng_state(saved["torch_rng"])
         return state

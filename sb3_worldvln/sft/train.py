@@ -52,12 +52,13 @@ import os
 import resource
 import time
 from collections.abc import Callable
-from dataclasses import asdict
+from dataclasses import asdict, replace
 
 import numpy as np
 import torch
 from torch import nn
 
+from sb3_worldvln.devices import resolve_device, to_device
 from sb3_worldvln.distributed import (
     DistContext,
     TensorSync,
@@ -67,6 +68,7 @@ from sb3_worldvln.distributed import (
     broadcast_module,
     broadcast_object,
     current_context,
+    rank_device,
     sync_buffers,
 )
 from sb3_worldvln.io import atomic_save_model
@@ -93,15 +95,17 @@ __all__ = ["CHECKPOINT", "LR_SCHEDULES", "MODEL_ZIP", "TOKENIZER_ZIP", "SFTConfi
            "raw_path", "smoothed_loss", "snapshot_path", "supervised_pretrain", "tokenizer_weights"]
 
 
-def build_model(env_config: dict, preset: str, model_overrides: dict | None = None, seed: int = 0):
-    """An SB3 ``PPO(WorldVLNPolicy, ...)`` sized by the demonstrations' env (one batched sub-env)."""
+def build_model(env_config: dict, preset: str, model_overrides: dict | None = None, seed: int = 0,
+                device: torch.device | str = "cpu"):
+    """An SB3 ``PPO(WorldVLNPolicy, ...)`` sized by the demonstrations' env (one batched sub-env), its
+    policy on ``device``."""
     from stable_baselines3 import PPO
 
     from sb3_worldvln.envs.vec_env import AerialVLNVecEnv
     from sb3_worldvln.policy import WorldVLNPolicy
 
     env = AerialVLNVecEnv(1, **env_config)
-    model = PPO(WorldVLNPolicy, env, n_steps=16, batch_size=16, seed=seed, device="cpu",
+    model = PPO(WorldVLNPolicy, env, n_steps=16, batch_size=16, seed=seed, device=device,
                 policy_kwargs=dict(preset=preset, **(model_overrides or {})))
     model.policy_kwargs = {**model.policy_kwargs, **model.policy.resolved_kwargs()}  # a self-contained zip
     return model
@@ -134,8 +138,10 @@ class Trainer:
         :func:`~sb3_worldvln.sft.hooks.default_hooks`. Only hooks write files; on ranks other than 0 those
         with ``output_only`` are left out.
     :param ctx: this process's place in a data-parallel run (default: the process group joined, if any);
-        ``data`` must be its part (:attr:`DemoData.part`).
-    :raises ValueError: if ``data`` is not this rank's part.
+        ``data`` must be its part (:attr:`DemoData.part`). Its device becomes the one ``config.device`` names
+        (a CUDA device without an index: GPU ``ctx.local_rank``), which the collectives' tensors use too.
+    :raises ValueError: if ``data`` is not this rank's part, or ``config.device`` names no device of this
+        machine (:class:`~sb3_worldvln.errors.UsageError`, one line).
     """
 
     def __init__(self, data: DemoData, out_dir: str | os.PathLike, config: SFTConfig, progress: bool = True,
@@ -145,12 +151,15 @@ class Trainer:
             raise ValueError(f"the demonstrations are part {tuple(data.part)} (rank, world size), but this process "
                              f"is rank {ctx.rank} of {ctx.world_size}; load DemoData(path, part=({ctx.rank}, "
                              f"{ctx.world_size}))")
+        self.device = rank_device(resolve_device(config.device, "SFTConfig.device"), ctx.local_rank)
+        self.ctx = ctx = replace(ctx, device=self.device)
         self.data, self.out_dir, self.config = data, os.fspath(out_dir), config
         self.progress = progress and ctx.is_main
         if ctx.is_main:
             os.makedirs(self.out_dir, exist_ok=True)
         torch.manual_seed(config.seed)
-        self.model = build_model(dict(data.env_config), config.preset, config.model_overrides, config.seed)
+        self.model = build_model(dict(data.env_config), config.preset, config.model_overrides, config.seed,
+                                 self.device)
         self.policy = self.model.policy
         self.policy.set_training_mode(True)
         extractor = self.policy.extractor
@@ -158,17 +167,18 @@ class Trainer:
             extractor.tokenizer, extractor.text_encoder, extractor.world_model)
         self.decoder = self.policy.action_decoder
         self.mconfig = self.policy.config
-        self.teacher = VideoActionTeacher(self.mconfig)
+        self.teacher = VideoActionTeacher(self.mconfig).to(self.device)
         self.goal_head, self.goals = None, None
         if config.goal_weight:
             width = self.mconfig.wm_width
-            self.goal_head = nn.Sequential(nn.Linear(width, 2 * width), nn.GELU(), nn.Linear(2 * width, GOAL_VALUES))
-            self.goals = torch.from_numpy(demo_goals(data))
+            self.goal_head = nn.Sequential(nn.Linear(width, 2 * width), nn.GELU(),
+                                           nn.Linear(2 * width, GOAL_VALUES)).to(self.device)
+            self.goals = to_device(demo_goals(data), self.device)
         self.language_head, self.language_labels = None, None
         if config.language_weight:
-            self.language_head = LanguageHead(self.mconfig.text_width)
+            self.language_head = LanguageHead(self.mconfig.text_width).to(self.device)
             spec = data.manifest["spec"]
-            self.language_labels = demo_language_labels(spec["suite"], spec["split"], data.episode_ids)
+            self.language_labels = demo_language_labels(spec["suite"], spec["split"], data.episode_ids, self.device)
         self.objective = MainObjective(self.policy, config, self.goal_head, self.language_head)
         self.state = TrainState(rng=np.random.default_rng(config.seed))
         hooks = default_hooks(self.progress) if hooks is None else hooks
@@ -268,7 +278,7 @@ class Trainer:
     def _phase_cache(self) -> None:
         t0 = time.perf_counter()
         self.tokenizer.eval()
-        self._set_cache(TokenCache.build(self.tokenizer, self.data, progress=self.progress))
+        self._set_cache(TokenCache.build(self.tokenizer, self.data, progress=self.progress, device=self.device))
         self.run_cache = self.cache
         seconds = time.perf_counter() - t0
         if self.ctx.active:  # rank 0 saves every rank's tokens; the phase lasts as long as the slowest rank
@@ -294,22 +304,22 @@ class Trainer:
     def tokenizer_step(self, index: np.ndarray) -> dict[str, float]:
         """One tokenizer update on the K + 1 frame clips of samples ``index`` (the tokenizer must
         require gradients, as in the tokenizer phase)."""
-        losses = self.tokenizer.losses(torch.from_numpy(self.data.segment_frames(index)))
+        losses = self.tokenizer.losses(self._frames(index))
         self._step("tokenizer", losses["loss"], self.tokenizer.parameters(), len(index))
         return {k: float(v.detach()) for k, v in losses.items()}
 
     def teacher_step(self, index: np.ndarray) -> dict[str, float]:
         """One teacher update: raw frames of samples ``index`` -> their expert actions."""
-        frames = torch.from_numpy(self.data.segment_frames(index))
-        loss = self.teacher.action_loss(self.teacher(frames), torch.from_numpy(self.data.expert_action[index]))
+        loss = self.teacher.action_loss(self.teacher(self._frames(index)),
+                                        to_device(self.data.expert_action[index], self.device))
         self._step("teacher", loss, self.teacher.parameters(), len(index))
         return {"loss": float(loss.detach())}
 
     def align_step(self, index: np.ndarray) -> dict[str, float]:
         """One update of the decoder's embedding towards the teacher's tokens (ground-truth latents)."""
         with torch.no_grad():
-            target = self.teacher.embed(torch.from_numpy(self.data.segment_frames(index)))
-            latents = self.tokenizer.embed(self._ensure_cache().batch(index))
+            target = self.teacher.embed(self._frames(index))
+            latents = self.tokenizer.embed(self._tokens(index))
         tokens = self.decoder.embed(latents[:, -self.k_lat - 1 : -self.k_lat], latents[:, -self.k_lat :])
         loss = alignment_loss(tokens, target)
         self._step("align", loss, self.optimizer("align").param_groups[0]["params"], len(index))
@@ -326,25 +336,35 @@ class Trainer:
         return self.objective(self.main_batch(index))
 
     def main_batch(self, index: np.ndarray) -> MainBatch:
-        """Samples ``index`` of the demonstrations, their clips from the token cache."""
-        data, rows = self.data, torch.as_tensor(index)
+        """Samples ``index`` of the demonstrations on the trainer's device, their clips from the token cache."""
+        data, device = self.data, self.device
         frames = None  # the observed clips' newest frames, which only a frame stem reads
         if self.mconfig.frame_stem_downsample:
-            frames = torch.from_numpy(data.observation_frames(index))
+            frames = to_device(data.observation_frames(index), device)
         language = None
         if self.language_head is not None:
-            episodes = torch.as_tensor(data.sample_episode[index])
+            episodes = torch.as_tensor(data.sample_episode[index], device=device)
             language = tuple(t[episodes] for t in self.language_labels)
+        scored = self._scored_clips(index)
         return MainBatch(
-            tokens=self._ensure_cache().batch(index),
-            instruction=torch.from_numpy(data.instruction[index]),
-            expert_action=torch.from_numpy(data.expert_action[index]),
-            state=torch.from_numpy(data.state[index]) if self.mconfig.state_dim else None,
+            tokens=self._tokens(index),
+            instruction=to_device(data.instruction[index], device),
+            expert_action=to_device(data.expert_action[index], device),
+            state=to_device(data.state[index], device) if self.mconfig.state_dim else None,
             frames=frames,
-            scored=self._scored_clips(index),
-            goals=None if self.goals is None else self.goals[rows],
+            scored=None if scored is None else scored.to(device, non_blocking=True),
+            goals=None if self.goals is None else self.goals[torch.as_tensor(index, device=device)],
             language=language,
         )
+
+    def _frames(self, index: np.ndarray) -> torch.Tensor:
+        """(B, K + 1, H, W, 3) uint8 segment clips of samples ``index`` on the trainer's device."""
+        return to_device(self.data.segment_frames(index), self.device)
+
+    def _tokens(self, index: np.ndarray) -> list[torch.Tensor]:
+        """The cached tokens of samples ``index`` (:meth:`TokenCache.batch`, gathered on the host, where the
+        cache lives) on the trainer's device."""
+        return [to_device(t.numpy(), self.device) for t in self._ensure_cache().batch(index)]
 
     def _step(self, phase: str, loss: torch.Tensor, params, samples: int) -> None:
         """One update of ``params`` on ``loss``, a mean over ``samples`` samples (the gradients' weight
@@ -383,7 +403,7 @@ class Trainer:
         perturbed segment rendered (None when the demonstrations hold no perturbed segment)."""
         if self.perturbed_rows is None:
             return None
-        flags = self.perturbed_rows[self.cache.sample_latents[torch.as_tensor(index)]]
+        flags = self.perturbed_rows[self.cache.sample_latents[torch.as_tensor(index, device="cpu")]]
         return torch.stack([~clip.any(1) for clip in self.policy.extractor.split_clips(flags)[1:]], 1)
 
     # ------------------------------------------------------------------------ optimizers, checkpoints
@@ -434,7 +454,7 @@ class Trainer:
         for name, module in self._modules().items():
             if module is not None:
                 module.load_state_dict(payload["modules"][name])
-        self.state = TrainState.from_checkpoint(payload["state"], self._make_optimizer)
+        self.state = TrainState.from_checkpoint(payload["state"], self._make_optimizer, self.device)
         return True
 
     # ---------------------------------------------------------------------------------- output
