@@ -85,16 +85,16 @@ def main_batch(policy: WorldVLNPolicy, host: dict[str, np.ndarray], device: torc
                      frames=frames[:, :1 + config.context_frames] if config.frame_stem_downsample else None)
 
 
-def sft_samples_per_s(preset: str, env: AerialVLNVecEnv, device: torch.device, batch: int, steps: int) -> dict:
-    """Main-phase samples/s of ``preset``: ``steps`` timed steps after two warm-up steps."""
+def sft_samples_per_s(preset: str, env_config: dict, device: torch.device, batch: int, steps: int) -> dict:
+    """Main-phase samples/s of ``preset`` (the model built by ``sft``'s own ``build_model`` for the drone env
+    ``env_config``, on ``device``): ``steps`` timed steps after two warm-up steps."""
     import torch
 
-    from sb3_worldvln.policy import WorldVLNPolicy
     from sb3_worldvln.sft import SFTConfig
     from sb3_worldvln.sft.losses import MainObjective
+    from sb3_worldvln.sft.train import build_model
 
-    torch.manual_seed(0)
-    policy = WorldVLNPolicy(env.observation_space, env.action_space, lambda _: 1e-4, preset=preset).to(device)
+    policy = build_model(env_config, preset, seed=0, device=device).policy
     config = SFTConfig(preset=preset)
     objective = MainObjective(policy, config)
     trained = [p for m in (policy.extractor.text_encoder, policy.extractor.world_model, policy.action_decoder)
@@ -195,8 +195,7 @@ def run(args: argparse.Namespace) -> int:
     rows = []
     for preset in args.presets or plan["presets"]:
         row = {"preset": preset}
-        row.update(sft_samples_per_s(preset, AerialVLNVecEnv(1, **env_config), device, plan["sft_batch"],
-                                     plan["sft_steps"]))
+        row.update(sft_samples_per_s(preset, env_config, device, plan["sft_batch"], plan["sft_steps"]))
         row.update(grpo_segments_per_s(preset, AerialVLNVecEnv(plan["n_envs"], **env_config), device, plan["grpo"]))
         rows.append(row)
         print_table([row], ["preset", "params", "sft_main_samples_per_s", "grpo_rollout_segments_per_s",

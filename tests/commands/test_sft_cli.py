@@ -17,7 +17,8 @@ OPTIONS = ['-h', '--help', '--suite', '--out', '--demos', '--episodes', '--n-env
            '--language-weight', '--min-main-steps', '--decoder-latents', '--no-predicted-grad', '--no-teacher',
            '--tokenizer-last', '--tokenizer-from', '--eval-every', '--eval-episodes', '--final-eval',
            '--checkpoint-minutes', '--snapshot-minutes', '--average-from-minutes', '--average-every',
-           '--tokenizer-share', '--teacher-share', '--align-share', '--resume', '--seed', '--demo-seed']
+           '--tokenizer-share', '--teacher-share', '--align-share', '--resume', '--seed', '--demo-seed',
+           '--device']  # --device: added since (stage 1 on a GPU)
 # Defaults of the command that differ from SFTConfig's: a final 100-episode validation.
 CLI_DEFAULTS = {"final_eval_episodes": 100}
 
