@@ -284,6 +284,26 @@ def test_sft_cuda_without_cuda_is_one_line_and_exit_2_before_the_demonstrations(
     assert not (tmp_path / "run").exists()
 
 
+@NO_CUDA
+def test_a_stage1_trainer_on_cuda_without_cuda_is_one_line(demos, tmp_path):
+    with pytest.raises(UsageError, match="SFTConfig.device 'cuda': CUDA is not available on this machine") as err:
+        _stage1(demos, tmp_path, device="cuda")
+    assert "\n" not in str(err.value)
+
+
+def test_a_rank_past_the_machines_gpus_is_one_line(monkeypatch):
+    from sb3_worldvln.sft.train import stage1_device
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: 1)
+    assert stage1_device("cuda", local_rank=0) == torch.device("cuda", 0)
+    assert stage1_device("auto", local_rank=0) == torch.device("cuda", 0)
+    with pytest.raises(UsageError, match=r"--device 'auto': the process with LOCAL_RANK=1 would drive GPU 1, but this "
+                                         r"machine has 1 CUDA device\(s\)"):
+        stage1_device("auto", local_rank=1, flag="--device")
+    assert stage1_device("cpu", local_rank=1) == torch.device("cpu")
+
+
 # ------------------------------------------------------------------------------------------ devices
 def test_resolve_device_reads_cpu_and_auto_and_refuses_nonsense():
     assert resolve_device("cpu") == torch.device("cpu")

@@ -118,9 +118,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from sb3_worldvln.devices import resolve_device
-    from sb3_worldvln.distributed import init_distributed, shutdown
+    from sb3_worldvln.distributed import init_distributed, shutdown, torchrun_placement
     from sb3_worldvln.model.config import make_config
+    from sb3_worldvln.sft.train import stage1_device
 
     try:  # a held-out style or a bad template file must fail before the demonstrations too
         _check_instructions(args.instructions)
@@ -142,7 +142,8 @@ def run(args: argparse.Namespace) -> int:
             tokenizer_weights(config.tokenizer_from, model_config)
         except (OSError, ValueError) as error:
             raise UsageError(f"--tokenizer-from: {error}") from None
-    device = resolve_device(config.device)  # one line, before the demonstrations, for CUDA this machine lacks
+    # One line, before the demonstrations, for CUDA (or a GPU per rank) that this machine lacks.
+    device = stage1_device(config.device, torchrun_placement()[2], "--device")
     ctx = init_distributed(device)
     try:
         trainer = _train(args, config, ctx)

@@ -71,6 +71,7 @@ from sb3_worldvln.distributed import (
     rank_device,
     sync_buffers,
 )
+from sb3_worldvln.errors import UsageError
 from sb3_worldvln.io import atomic_save_model
 from sb3_worldvln.model.action_decoder import VideoActionTeacher, alignment_loss
 from sb3_worldvln.model.config import WorldVLNConfig
@@ -92,7 +93,7 @@ from sb3_worldvln.sft.state import (
 
 # Re-exported: the names scripts import from this module.
 __all__ = ["CHECKPOINT", "LR_SCHEDULES", "MODEL_ZIP", "TOKENIZER_ZIP", "SFTConfig", "Trainer", "build_model",
-           "raw_path", "smoothed_loss", "snapshot_path", "supervised_pretrain", "tokenizer_weights"]
+           "raw_path", "smoothed_loss", "snapshot_path", "stage1_device", "supervised_pretrain", "tokenizer_weights"]
 
 
 def build_model(env_config: dict, preset: str, model_overrides: dict | None = None, seed: int = 0,
@@ -109,6 +110,22 @@ def build_model(env_config: dict, preset: str, model_overrides: dict | None = No
                 policy_kwargs=dict(preset=preset, **(model_overrides or {})))
     model.policy_kwargs = {**model.policy_kwargs, **model.policy.resolved_kwargs()}  # a self-contained zip
     return model
+
+
+def stage1_device(name: str, local_rank: int = 0, flag: str = "SFTConfig.device") -> torch.device:
+    """The device a stage-1 process trains on: ``name`` (:func:`~sb3_worldvln.devices.resolve_device`), a
+    CUDA device without an index being GPU ``local_rank`` (torchrun's one GPU per process).
+
+    :param flag: what the user set, for the message.
+    :raises UsageError: for a name that is no device of this machine, or a ``local_rank`` past its GPUs
+        (one line).
+    """
+    device = rank_device(resolve_device(name, flag), local_rank)
+    if device.type == "cuda" and device.index >= torch.cuda.device_count():
+        raise UsageError(f"{flag} {name!r}: the process with LOCAL_RANK={local_rank} would drive GPU {device.index}, "
+                         f"but this machine has {torch.cuda.device_count()} CUDA device(s); start at most that "
+                         "many processes per node (torchrun --nproc_per_node)")
+    return device
 
 
 def tokenizer_weights(path: str, config: WorldVLNConfig) -> dict[str, torch.Tensor]:
@@ -151,7 +168,7 @@ class Trainer:
             raise ValueError(f"the demonstrations are part {tuple(data.part)} (rank, world size), but this process "
                              f"is rank {ctx.rank} of {ctx.world_size}; load DemoData(path, part=({ctx.rank}, "
                              f"{ctx.world_size}))")
-        self.device = rank_device(resolve_device(config.device, "SFTConfig.device"), ctx.local_rank)
+        self.device = stage1_device(config.device, ctx.local_rank)
         self.ctx = ctx = replace(ctx, device=self.device)
         self.data, self.out_dir, self.config = data, os.fspath(out_dir), config
         self.progress = progress and ctx.is_main
