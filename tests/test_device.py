@@ -1,8 +1,8 @@
-"""``device=`` end to end, checked on the CPU: no forward, rollout or update path of the package makes a
-tensor without naming its device (on a GPU it would land on the CPU and fail, or copy, at its first use
-beside CUDA tensors); a policy's forward syncs the host at most where it must; a ``--device cuda`` on a
-machine without CUDA is a one-line error with exit code 2 (the GPU benchmark's own tests are in
-tests/bench/test_gpu_bench.py).
+"""``device=`` end to end, checked on the CPU: no forward, rollout or update path of the package, nor a
+whole stage-1 run, makes a tensor without naming its device (on a GPU it would land on the CPU and fail,
+or copy, at its first use beside CUDA tensors); a policy's forward syncs the host at most where it must; a
+``--device cuda`` on a machine without CUDA is a one-line error with exit code 2, and a stage-1 checkpoint
+a CUDA run wrote resumes on the CPU (the GPU benchmark's own tests are in tests/bench/test_gpu_bench.py).
 
 :class:`DeviceAudit` is a ``TorchFunctionMode``: it sees every torch call, and records each tensor
 factory called from the package without ``device=`` and each host sync, by op and file:line.

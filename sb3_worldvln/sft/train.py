@@ -38,6 +38,12 @@ run folder: a checkpoint and the token cache it loads reach the others over the 
 files are those of one process (``tokens.npz`` holds every rank's tokens), so ``resume`` works at any world
 size. At world size 1 nothing of this runs: the run is the single-process one, bit for bit.
 
+Devices: the model, the teacher and the auxiliary heads train on ``config.device`` (:func:`stage1_device`;
+under torchrun a CUDA rank drives GPU ``LOCAL_RANK`` and the ranks join with nccl). The demonstrations and
+the token cache stay in host memory, each batch copied to the device from pinned memory without blocking;
+a checkpoint is read onto the CPU and its weights and optimizer states moved to the run's device, so a run
+resumes on another device than the one that wrote it.
+
 The pieces: :mod:`~sb3_worldvln.sft.config` (settings), :mod:`~sb3_worldvln.sft.state` (the typed state
 and the checkpoint file), :mod:`~sb3_worldvln.sft.losses` (the main phase's losses of a batch),
 :mod:`~sb3_worldvln.sft.budget` (how long a phase's loop runs), :mod:`~sb3_worldvln.sft.hooks` (logs,
