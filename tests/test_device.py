@@ -252,6 +252,8 @@ def test_a_whole_stage1_run_makes_no_tensor_without_a_device(demos, tmp_path):
         tokenizer=2, cache=0, teacher=1, align=1, main=2)
     assert [record["episodes"] for record in trainer.state.history] == [1, 1, 1]  # after each main step, final
     assert not audit.strays, f"tensors made without device=: {dict(audit.strays)}"
+    # The trainer itself waits for the device once a step: one copy of the step's logged losses.
+    assert sum(n for site, n in audit.syncs.items() if "sft/train.py" in site) == trainer.state.total_steps == 6
     devices = {t.device for m in trainer._modules().values() for t in (*m.parameters(), *m.buffers())}
     assert devices == {torch.device("cpu")} == {trainer.ctx.device}
 

@@ -134,6 +134,12 @@ def stage1_device(name: str, local_rank: int = 0, flag: str = "SFTConfig.device"
     return device
 
 
+def host_scalars(losses: dict[str, torch.Tensor]) -> dict[str, float]:
+    """``losses`` (scalar tensors of one dtype) as floats, copied to the host at once: one wait for the
+    device per step rather than one per loss."""
+    return dict(zip(losses, torch.stack([v.detach() for v in losses.values()]).tolist()))
+
+
 def tokenizer_weights(path: str, config: WorldVLNConfig) -> dict[str, torch.Tensor]:
     """The tokenizer state dict of the model zip at ``path`` (any zip :func:`load_model` reads).
 
@@ -329,7 +335,7 @@ class Trainer:
         require gradients, as in the tokenizer phase)."""
         losses = self.tokenizer.losses(self._frames(index))
         self._step("tokenizer", losses["loss"], self.tokenizer.parameters(), len(index))
-        return {k: float(v.detach()) for k, v in losses.items()}
+        return host_scalars(losses)
 
     def teacher_step(self, index: np.ndarray) -> dict[str, float]:
         """One teacher update: raw frames of samples ``index`` -> their expert actions."""
@@ -352,7 +358,7 @@ class Trainer:
         """One update of text encoder, world model and decoder on L_wm + L_act of samples ``index``."""
         losses = self.main_losses(index)
         self._step("main", losses["loss"], self.optimizer("main").param_groups[0]["params"], len(index))
-        return {k: float(v.detach()) for k, v in losses.items()}
+        return host_scalars(losses)
 
     def main_losses(self, index: np.ndarray) -> dict[str, torch.Tensor]:
         """The main phase's losses of samples ``index`` (:class:`~sb3_worldvln.sft.losses.MainObjective`)."""
