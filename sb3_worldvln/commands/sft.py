@@ -26,7 +26,7 @@ SFT_FIELDS = (
     "act_weight", "goal_weight", "language_weight", "min_main_steps", "decoder_latents", "predicted_grad",
     "teacher", "tokenizer_keep_best", "tokenizer_from", "eval_every_minutes", "eval_episodes",
     "final_eval_episodes", "checkpoint_minutes", "snapshot_minutes", "average_from_minutes", "average_every",
-    "tokenizer_share", "teacher_share", "align_share", "seed",
+    "tokenizer_share", "teacher_share", "align_share", "seed", "device",
 )
 
 
@@ -80,6 +80,8 @@ def _sft_args():
                                                 "(default: %(default)s)"),
         **{f"{phase}_share": Flag(help=share.format(phase)) for phase in ("tokenizer", "teacher", "align")},
         "seed": Flag(help="seed of training (and of the demonstrations, unless --demo-seed)"),
+        "device": Flag(help="where training runs: auto (CUDA when available), cpu, cuda or cuda:N; under torchrun "
+                            "cuda is GPU LOCAL_RANK (default: %(default)s)"),
     }
     return ConfigArgs(SFTConfig, SFT_FIELDS, flags)
 
@@ -116,8 +118,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from sb3_worldvln.distributed import init_distributed, shutdown
+    from sb3_worldvln.distributed import init_distributed, shutdown, torchrun_placement
     from sb3_worldvln.model.config import make_config
+    from sb3_worldvln.sft.train import stage1_device
 
     try:  # a held-out style or a bad template file must fail before the demonstrations too
         _check_instructions(args.instructions)
@@ -139,7 +142,9 @@ def run(args: argparse.Namespace) -> int:
             tokenizer_weights(config.tokenizer_from, model_config)
         except (OSError, ValueError) as error:
             raise UsageError(f"--tokenizer-from: {error}") from None
-    ctx = init_distributed("cpu")
+    # One line, before the demonstrations, for CUDA (or a GPU per rank) that this machine lacks.
+    device = stage1_device(config.device, torchrun_placement()[2], "--device")
+    ctx = init_distributed(device)
     try:
         trainer = _train(args, config, ctx)
     finally:
