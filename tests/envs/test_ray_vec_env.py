@@ -185,7 +185,10 @@ def test_a_dead_actor_or_a_hung_one_is_a_clear_error_within_the_bound():
         env.reset()
         env.set_attr("marker", 7, indices=[1])
         assert env.get_attr("marker", indices=[1]) == [7]
-        assert env.env_is_wrapped(gym.wrappers.TimeLimit) == [True, True]
+        # OrderEnforcing, not TimeLimit: importing rl_zoo3 (other tests do) replaces gymnasium's TimeLimit with
+        # its PatchedTimeLimit in this process only, so the actors' CartPoles are wrapped by another class.
+        assert env.env_is_wrapped(gym.wrappers.OrderEnforcing) == [True, True]
+        assert env.env_is_wrapped(gym.wrappers.RecordEpisodeStatistics) == [False, False]
         env.timeout_s = 2
         ray.kill(env._actors[1])
         start = time.monotonic()
