@@ -8,7 +8,8 @@ from sb3_worldvln.cli import main
 from sb3_worldvln.model.config import PRESETS
 
 
-@pytest.mark.timeout(120)  # 10 to 25 s: two spawned ranks import torch and build GRPO
+@pytest.mark.slow  # 10 to 25 s: spawned ranks import torch and build GRPO (tests/grpo/test_distributed.py covers DDP)
+@pytest.mark.timeout(120)
 def test_ddp_bench_times_world_sizes_1_and_2_and_models_every_preset(tmp_path, one_thread):
     out = tmp_path / "ddp.json"
     assert main(["bench", "ddp", "--presets", "tiny", "--n-envs", "2", "--group-size", "2", "--n-steps", "1",
@@ -31,7 +32,8 @@ def test_ddp_bench_unknown_preset_is_one_line(capsys):
     assert "--presets ['huge'] are not presets" in capsys.readouterr().err
 
 
-@pytest.mark.timeout(180)  # demonstrations, then two spawned ranks per preset import torch and build stage 1
+@pytest.mark.slow  # about 10 s: demonstrations, then spawned ranks build stage 1 (tests/test_sft_distributed.py)
+@pytest.mark.timeout(180)
 def test_ddp_sft_bench_times_world_sizes_1_and_2(tmp_path, one_thread):
     out = tmp_path / "ddp_sft.json"
     assert main(["bench", "ddp-sft", "--presets", "tiny", "--episodes", "4", "--height", "32", "--width", "32",

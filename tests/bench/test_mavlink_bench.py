@@ -9,7 +9,8 @@ pytest.importorskip("pymavlink")
 from sb3_worldvln.cli import main  # noqa: E402
 
 
-@pytest.mark.timeout(120)  # about 20 s, mostly the simulated vehicle's real-time takeoff and holds
+@pytest.mark.slow  # about 20 s of the simulated vehicle's real-time takeoff and holds; tests/mavlink covers each
+@pytest.mark.timeout(120)
 def test_mavlink_bench_one_trial_reports_every_reaction_and_the_fence(tmp_path):
     out = tmp_path / "mavlink.json"
     assert main(["bench", "mavlink", "--trials", "1", "--segments", "5", "--json", str(out)]) == 0
