@@ -115,10 +115,18 @@ class ConfigArgs:
         inverted = self._hints[name] is bool and self._default(name) is True
         return ("--no-" if inverted else "--") + name.replace("_", "-")
 
-    def add_to(self, parser: argparse.ArgumentParser | argparse._ArgumentGroup) -> None:
-        """Add one option per field to ``parser`` (its ``dest`` is the field's name)."""
+    def add_to(self, parser: argparse.ArgumentParser | argparse._ArgumentGroup, *, only_given: bool = False) -> None:
+        """Add one option per field to ``parser`` (its ``dest`` is the field's name).
+
+        :param only_given: options left off the command line stay out of the parsed namespace (and so out
+            of :meth:`values`), for commands whose flags override a file's values.
+        """
         for name in self.fields:
-            parser.add_argument(self.option(name), **self._argument(name))
+            kwargs = self._argument(name)
+            if only_given:  # the help still names the value the field takes when the option is left off
+                kwargs["help"] = f"{kwargs['help'] or ''} (default: {self._default(name)})".strip().replace("%", "%%")
+                kwargs["default"] = argparse.SUPPRESS
+            parser.add_argument(self.option(name), **kwargs)
 
     def _argument(self, name: str) -> dict[str, Any]:
         flag, f = self.flags.get(name, Flag()), self._fields[name]
@@ -149,9 +157,12 @@ class ConfigArgs:
         return kwargs
 
     def values(self, args: argparse.Namespace) -> dict[str, Any]:
-        """The fields' values in ``args`` parsed by a parser :meth:`add_to` filled."""
+        """The fields' values in ``args`` parsed by a parser :meth:`add_to` filled (with ``only_given``: the
+        fields given on the command line)."""
         out = {}
         for name in self.fields:
+            if not hasattr(args, name):
+                continue
             flag, value = self.flags.get(name, Flag()), getattr(args, name)
             kind, is_tuple = _base_type(self._hints[name])
             if kind is bool and not flag.action:

@@ -95,3 +95,12 @@ def test_unknown_fields_and_unconvertible_types_are_refused():
 def test_the_module_imports_no_torch():
     code = "import sys, sb3_worldvln.config_args; sys.exit('torch' in sys.modules)"
     assert subprocess.run([sys.executable, "-c", code]).returncode == 0
+
+
+def test_only_given_options_reach_the_values_so_they_can_override_a_file():
+    parser = argparse.ArgumentParser()
+    ConfigArgs(Example, ["rate", "off", "mode", "cap"]).add_to(parser, only_given=True)
+    args = ConfigArgs(Example, ["rate", "off", "mode", "cap"])
+    assert args.values(parser.parse_args([])) == {}
+    assert args.values(parser.parse_args(["--rate", "0.1", "--off"])) == {"rate": 0.1, "off": True}
+    assert "(default: 0.5)" in parser.format_help()

@@ -21,23 +21,21 @@ from sb3_worldvln.errors import UsageError
 _MAPPINGS = ("env_kwargs", "algo_kwargs")
 
 
-def add_arguments(parser: argparse.ArgumentParser) -> None:
+def _train_args():
+    """The options of every :class:`DistributedTrainConfig` field, only those given reaching the config."""
+    from sb3_worldvln.config_args import ConfigArgs, Flag
     from sb3_worldvln.grpo.distributed_train import DistributedTrainConfig
 
+    flags = {name: Flag(type=yaml.safe_load, metavar="YAML", help=f"a yaml mapping, e.g. '{example}'")
+             for name, example in zip(_MAPPINGS, ("{height: 64}", "{kl_coef: 0.1}"), strict=True)}
+    for name in ("tensorboard", "check_sync"):  # --x and --no-x both, so a flag can undo the yaml's value
+        flags[name] = Flag(option=f"--{name.replace('_', '-')}", action=argparse.BooleanOptionalAction, convert=bool)
+    return ConfigArgs(DistributedTrainConfig, [f.name for f in dataclasses.fields(DistributedTrainConfig)], flags)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", help="yaml of the run's fields (the flags below override it)")
-    defaults = DistributedTrainConfig()
-    for f in dataclasses.fields(DistributedTrainConfig):
-        flag = "--" + f.name.replace("_", "-")
-        default = getattr(defaults, f.name)
-        if f.type == "bool":
-            parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=None,
-                                help=f"default: {default}")
-        elif f.name in _MAPPINGS:
-            parser.add_argument(flag, type=yaml.safe_load, default=None, metavar="YAML",
-                                help="a yaml mapping, e.g. '{height: 64}'")
-        else:
-            kind = {"int": int, "float": float}.get(str(f.type), str)
-            parser.add_argument(flag, type=kind, default=None, help=f"default: {default}")
+    _train_args().add_to(parser, only_given=True)
 
 
 def config_of(args: argparse.Namespace):
@@ -47,8 +45,7 @@ def config_of(args: argparse.Namespace):
     """
     from sb3_worldvln.grpo.distributed_train import DistributedTrainConfig
 
-    names = [f.name for f in dataclasses.fields(DistributedTrainConfig)]
-    overrides = {name: getattr(args, name) for name in names if getattr(args, name, None) is not None}
+    overrides = _train_args().values(args)
     for name in _MAPPINGS:
         if name in overrides and not isinstance(overrides[name], dict):
             raise UsageError(f"--{name.replace('_', '-')} {overrides[name]!r} is not a yaml mapping")
