@@ -335,13 +335,18 @@ def _float_keys(summary: dict[str, Any]) -> list[str]:
     return [key for key, value in summary.items() if isinstance(value, float)]
 
 
+def _table_rows(styles: dict[str, dict[str, Any]]) -> list[dict[str, Any]]:
+    """The rows of a report's tables: per style, each seed's summary then the mean (the mean alone for one seed)."""
+    return [r for style in styles.values() for r in ([*style["per_seed"], style] if len(style["per_seed"]) > 1
+                                                     else [style])]
+
+
 def format_report(report: dict[str, Any]) -> str:
     """The paper-style tables (per instruction style, one row per seed, then the mean) and the overall
     metrics with spread. ``report`` is :func:`run`'s (``rows``: style -> :func:`combine` output) or one
     :func:`combine` output."""
     styles = report.get("rows") or {report["instructions"]: report}
-    rows = [r for style in styles.values()
-            for r in ([*style["per_seed"], style] if len(style["per_seed"]) > 1 else [style])]
+    rows = _table_rows(styles)
     title = f"{report['policy']} on {report['suite']}/{report['split']}, {', '.join(styles)} instructions"
     lines = [f"## {title}, {report['episodes']} episodes, seeds {report['seeds']}", ""]
     if {"open", "heldout"} & set(styles):
@@ -365,8 +370,7 @@ def format_env_report(report: dict[str, Any]) -> str:
     """The tables of a non-drone ``--env`` run: SR per class and the overall SR, return, length and
     final distance, one row per seed (with several) and per style."""
     styles = report["rows"]
-    rows = [r for style in styles.values()
-            for r in ([*style["per_seed"], style] if len(style["per_seed"]) > 1 else [style])]
+    rows = _table_rows(styles)
     groups = list(next(iter(styles.values()))["classes"])
     lines = [f"## {report['policy']} on {report['env']}/{report['split']}, {', '.join(styles)} instructions, "
              f"{report['episodes']} episodes, seeds {report['seeds']}", ""]
