@@ -333,16 +333,13 @@ class Trainer:
     def tokenizer_step(self, index: np.ndarray) -> dict[str, float]:
         """One tokenizer update on the K + 1 frame clips of samples ``index`` (the tokenizer must
         require gradients, as in the tokenizer phase)."""
-        losses = self.tokenizer.losses(self._frames(index))
-        self._step("tokenizer", losses["loss"], self.tokenizer.parameters(), len(index))
-        return host_scalars(losses)
+        return self._step("tokenizer", self.tokenizer.losses(self._frames(index)), len(index))
 
     def teacher_step(self, index: np.ndarray) -> dict[str, float]:
         """One teacher update: raw frames of samples ``index`` -> their expert actions."""
         loss = self.teacher.action_loss(self.teacher(self._frames(index)),
                                         to_device(self.data.expert_action[index], self.device))
-        self._step("teacher", loss, self.teacher.parameters(), len(index))
-        return {"loss": float(loss.detach())}
+        return self._step("teacher", {"loss": loss}, len(index))
 
     def align_step(self, index: np.ndarray) -> dict[str, float]:
         """One update of the decoder's embedding towards the teacher's tokens (ground-truth latents)."""
@@ -350,15 +347,11 @@ class Trainer:
             target = self.teacher.embed(self._frames(index))
             latents = self.tokenizer.embed(self._tokens(index))
         tokens = self.decoder.embed(latents[:, -self.k_lat - 1 : -self.k_lat], latents[:, -self.k_lat :])
-        loss = alignment_loss(tokens, target)
-        self._step("align", loss, self.optimizer("align").param_groups[0]["params"], len(index))
-        return {"loss": float(loss.detach())}
+        return self._step("align", {"loss": alignment_loss(tokens, target)}, len(index))
 
     def main_step(self, index: np.ndarray) -> dict[str, float]:
         """One update of text encoder, world model and decoder on L_wm + L_act of samples ``index``."""
-        losses = self.main_losses(index)
-        self._step("main", losses["loss"], self.optimizer("main").param_groups[0]["params"], len(index))
-        return host_scalars(losses)
+        return self._step("main", self.main_losses(index), len(index))
 
     def main_losses(self, index: np.ndarray) -> dict[str, torch.Tensor]:
         """The main phase's losses of samples ``index`` (:class:`~sb3_worldvln.sft.losses.MainObjective`)."""
@@ -395,16 +388,19 @@ class Trainer:
         cache lives) on the trainer's device."""
         return [to_device(t.numpy(), self.device) for t in self._ensure_cache().batch(index)]
 
-    def _step(self, phase: str, loss: torch.Tensor, params, samples: int) -> None:
-        """One update of ``params`` on ``loss``, a mean over ``samples`` samples (the gradients' weight
-        in the mean over ranks)."""
-        opt, params = self.optimizer(phase), list(params)
+    def _step(self, phase: str, losses: dict[str, torch.Tensor], samples: int) -> dict[str, float]:
+        """One update of the parameters of ``phase``'s optimizer on ``losses["loss"]``, a mean over
+        ``samples`` samples (the gradients' weight in the mean over ranks); returns ``losses`` as floats
+        (:func:`host_scalars`: the step's one wait for the device)."""
+        opt = self.optimizer(phase)
+        params = opt.param_groups[0]["params"]
         opt.zero_grad(set_to_none=True)
-        loss.backward()
+        losses["loss"].backward()
         all_reduce_gradients(params, self.ctx, weight=samples)
         nn.utils.clip_grad_norm_(params, self.config.grad_clip)
         opt.step()
         sync_buffers(self.policy, self.ctx)  # the text encoder's mask of the words training has seen
+        return host_scalars(losses)
 
     def _sample(self, n: int | None = None, labelled: bool = True) -> np.ndarray:
         """Random sample indices of this rank's part: of labelled samples (the default; see
