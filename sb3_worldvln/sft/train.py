@@ -217,7 +217,7 @@ class Trainer:
         self.part_sizes = all_gather_objects((len(data), len(data.labelled), len(data.episode_ids)), ctx)
         self.cache: TokenCache | None = None  # of this rank's part
         self.run_cache: TokenCache | None = None  # of every rank's, on rank 0 as the cache phase ends
-        self.perturbed_rows: torch.Tensor | None = None  # (N_lat,) bool, set with the cache
+        self.scored: torch.Tensor | None = None  # (N, n_clips - 1) bool, set with the cache (_scored_clips)
         self.report: dict | None = None
         self.k_lat = self.mconfig.clip_latent_frames
 
@@ -413,8 +413,11 @@ class Trainer:
         return self.data.labelled[index] if labelled else index
 
     def _set_cache(self, cache: TokenCache) -> None:
-        self.cache = cache
-        self.perturbed_rows = cache.perturbed_rows(self.data, self.k_lat) if self.data.perturbed.any() else None
+        """Use ``cache`` (this rank's part) and flag, once for every sample, the clips L_wm scores."""
+        self.cache, self.scored = cache, None
+        if self.data.perturbed.any():
+            flags = cache.perturbed_rows(self.data, self.k_lat)[cache.sample_latents]  # (N, T_lat)
+            self.scored = torch.stack([~clip.any(1) for clip in self.policy.extractor.split_clips(flags)[1:]], 1)
 
     def _ensure_cache(self) -> TokenCache:
         """This rank's part of the token cache; read from ``OUT/tokens.npz`` (by rank 0) when resuming."""
@@ -426,10 +429,7 @@ class Trainer:
     def _scored_clips(self, index: np.ndarray) -> torch.Tensor | None:
         """(B, n_clips - 1) bool: the predicted clips of samples ``index`` that L_wm scores, those no
         perturbed segment rendered (None when the demonstrations hold no perturbed segment)."""
-        if self.perturbed_rows is None:
-            return None
-        flags = self.perturbed_rows[self.cache.sample_latents[torch.as_tensor(index, device="cpu")]]
-        return torch.stack([~clip.any(1) for clip in self.policy.extractor.split_clips(flags)[1:]], 1)
+        return None if self.scored is None else self.scored[torch.as_tensor(index, device="cpu")]
 
     # ------------------------------------------------------------------------ optimizers, checkpoints
     def optimizer(self, phase: str) -> torch.optim.Optimizer:
