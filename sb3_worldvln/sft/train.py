@@ -175,7 +175,7 @@ class Trainer:
 
     def __init__(self, data: DemoData, out_dir: str | os.PathLike, config: SFTConfig, progress: bool = True,
                  hooks: list[Hook] | None = None, ctx: DistContext | None = None) -> None:
-        self.ctx = ctx = current_context() if ctx is None else ctx
+        ctx = current_context() if ctx is None else ctx
         if tuple(data.part) != (ctx.rank, ctx.world_size):
             raise ValueError(f"the demonstrations are part {tuple(data.part)} (rank, world size), but this process "
                              f"is rank {ctx.rank} of {ctx.world_size}; load DemoData(path, part=({ctx.rank}, "
