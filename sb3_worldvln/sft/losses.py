@@ -1,8 +1,9 @@
 """The main phase's losses as a function of (model, batch): :class:`MainObjective` and its
 :class:`MainBatch`.
 
-The objective is an ``nn.Module`` whose ``forward`` computes every loss, so that a data-parallel wrapper
-(which synchronises gradients of what runs through its ``forward``) can wrap it as it is. It reads the
+The objective is an ``nn.Module`` whose ``forward`` computes every loss; it holds the policy's modules
+and the auxiliary heads, no state of its own. Data-parallel runs wrap nothing: the trainer averages the
+gradients after ``backward`` (:func:`~sb3_worldvln.distributed.all_reduce_gradients`). It reads the
 batch through :meth:`~sb3_worldvln.features.WorldVLNExtractor.world_model_inputs`, the code path of the
 policy's own forward.
 """
