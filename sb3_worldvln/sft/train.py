@@ -175,7 +175,7 @@ class Trainer:
 
     def __init__(self, data: DemoData, out_dir: str | os.PathLike, config: SFTConfig, progress: bool = True,
                  hooks: list[Hook] | None = None, ctx: DistContext | None = None) -> None:
-        self.ctx = ctx = current_context() if ctx is None else ctx
+        ctx = current_context() if ctx is None else ctx
         if tuple(data.part) != (ctx.rank, ctx.world_size):
             raise ValueError(f"the demonstrations are part {tuple(data.part)} (rank, world size), but this process "
                              f"is rank {ctx.rank} of {ctx.world_size}; load DemoData(path, part=({ctx.rank}, "
@@ -217,7 +217,7 @@ class Trainer:
         self.part_sizes = all_gather_objects((len(data), len(data.labelled), len(data.episode_ids)), ctx)
         self.cache: TokenCache | None = None  # of this rank's part
         self.run_cache: TokenCache | None = None  # of every rank's, on rank 0 as the cache phase ends
-        self.perturbed_rows: torch.Tensor | None = None  # (N_lat,) bool, set with the cache
+        self.scored: torch.Tensor | None = None  # (N, n_clips - 1) bool, set with the cache (_scored_clips)
         self.report: dict | None = None
         self.k_lat = self.mconfig.clip_latent_frames
 
@@ -333,16 +333,13 @@ class Trainer:
     def tokenizer_step(self, index: np.ndarray) -> dict[str, float]:
         """One tokenizer update on the K + 1 frame clips of samples ``index`` (the tokenizer must
         require gradients, as in the tokenizer phase)."""
-        losses = self.tokenizer.losses(self._frames(index))
-        self._step("tokenizer", losses["loss"], self.tokenizer.parameters(), len(index))
-        return host_scalars(losses)
+        return self._step("tokenizer", self.tokenizer.losses(self._frames(index)), len(index))
 
     def teacher_step(self, index: np.ndarray) -> dict[str, float]:
         """One teacher update: raw frames of samples ``index`` -> their expert actions."""
         loss = self.teacher.action_loss(self.teacher(self._frames(index)),
                                         to_device(self.data.expert_action[index], self.device))
-        self._step("teacher", loss, self.teacher.parameters(), len(index))
-        return {"loss": float(loss.detach())}
+        return self._step("teacher", {"loss": loss}, len(index))
 
     def align_step(self, index: np.ndarray) -> dict[str, float]:
         """One update of the decoder's embedding towards the teacher's tokens (ground-truth latents)."""
@@ -350,15 +347,11 @@ class Trainer:
             target = self.teacher.embed(self._frames(index))
             latents = self.tokenizer.embed(self._tokens(index))
         tokens = self.decoder.embed(latents[:, -self.k_lat - 1 : -self.k_lat], latents[:, -self.k_lat :])
-        loss = alignment_loss(tokens, target)
-        self._step("align", loss, self.optimizer("align").param_groups[0]["params"], len(index))
-        return {"loss": float(loss.detach())}
+        return self._step("align", {"loss": alignment_loss(tokens, target)}, len(index))
 
     def main_step(self, index: np.ndarray) -> dict[str, float]:
         """One update of text encoder, world model and decoder on L_wm + L_act of samples ``index``."""
-        losses = self.main_losses(index)
-        self._step("main", losses["loss"], self.optimizer("main").param_groups[0]["params"], len(index))
-        return host_scalars(losses)
+        return self._step("main", self.main_losses(index), len(index))
 
     def main_losses(self, index: np.ndarray) -> dict[str, torch.Tensor]:
         """The main phase's losses of samples ``index`` (:class:`~sb3_worldvln.sft.losses.MainObjective`)."""
@@ -395,16 +388,19 @@ class Trainer:
         cache lives) on the trainer's device."""
         return [to_device(t.numpy(), self.device) for t in self._ensure_cache().batch(index)]
 
-    def _step(self, phase: str, loss: torch.Tensor, params, samples: int) -> None:
-        """One update of ``params`` on ``loss``, a mean over ``samples`` samples (the gradients' weight
-        in the mean over ranks)."""
-        opt, params = self.optimizer(phase), list(params)
+    def _step(self, phase: str, losses: dict[str, torch.Tensor], samples: int) -> dict[str, float]:
+        """One update of the parameters of ``phase``'s optimizer on ``losses["loss"]``, a mean over
+        ``samples`` samples (the gradients' weight in the mean over ranks); returns ``losses`` as floats
+        (:func:`host_scalars`: the step's one wait for the device)."""
+        opt = self.optimizer(phase)
+        params = opt.param_groups[0]["params"]
         opt.zero_grad(set_to_none=True)
-        loss.backward()
+        losses["loss"].backward()
         all_reduce_gradients(params, self.ctx, weight=samples)
         nn.utils.clip_grad_norm_(params, self.config.grad_clip)
         opt.step()
         sync_buffers(self.policy, self.ctx)  # the text encoder's mask of the words training has seen
+        return host_scalars(losses)
 
     def _sample(self, n: int | None = None, labelled: bool = True) -> np.ndarray:
         """Random sample indices of this rank's part: of labelled samples (the default; see
@@ -417,8 +413,11 @@ class Trainer:
         return self.data.labelled[index] if labelled else index
 
     def _set_cache(self, cache: TokenCache) -> None:
-        self.cache = cache
-        self.perturbed_rows = cache.perturbed_rows(self.data, self.k_lat) if self.data.perturbed.any() else None
+        """Use ``cache`` (this rank's part) and flag, once for every sample, the clips L_wm scores."""
+        self.cache, self.scored = cache, None
+        if self.data.perturbed.any():
+            flags = cache.perturbed_rows(self.data, self.k_lat)[cache.sample_latents]  # (N, T_lat)
+            self.scored = torch.stack([~clip.any(1) for clip in self.policy.extractor.split_clips(flags)[1:]], 1)
 
     def _ensure_cache(self) -> TokenCache:
         """This rank's part of the token cache; read from ``OUT/tokens.npz`` (by rank 0) when resuming."""
@@ -430,10 +429,7 @@ class Trainer:
     def _scored_clips(self, index: np.ndarray) -> torch.Tensor | None:
         """(B, n_clips - 1) bool: the predicted clips of samples ``index`` that L_wm scores, those no
         perturbed segment rendered (None when the demonstrations hold no perturbed segment)."""
-        if self.perturbed_rows is None:
-            return None
-        flags = self.perturbed_rows[self.cache.sample_latents[torch.as_tensor(index, device="cpu")]]
-        return torch.stack([~clip.any(1) for clip in self.policy.extractor.split_clips(flags)[1:]], 1)
+        return None if self.scored is None else self.scored[torch.as_tensor(index, device="cpu")]
 
     # ------------------------------------------------------------------------ optimizers, checkpoints
     def optimizer(self, phase: str) -> torch.optim.Optimizer:
