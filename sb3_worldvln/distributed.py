@@ -17,7 +17,8 @@ unchanged (and exactly as before) in one plain process:
   across ranks inside its own forward pass (the tokenizer's dead-code restarts);
 * :func:`main_process_first`: rank 0 runs a block (a collection the others then read) before the rest;
 * :func:`check_identical`: a digest of a module's bits gathered from every rank (tests, debug flag);
-* :func:`main_process_only`: a decorator for writes (checkpoints, logs) that only rank 0 makes.
+* :func:`main_process_only`: a decorator for writes (checkpoints, logs) that only rank 0 makes;
+* :func:`spawn_loopback_ranks`: N ranks on this machine as torchrun would start them (benchmarks, tests).
 
 Why flat buckets rather than ``DistributedDataParallel``: DDP all-reduces from inside the forward
 pass of the module it wraps, but SB3 calls its policy's methods (``evaluate_actions``,
@@ -36,6 +37,7 @@ import contextlib
 import functools
 import hashlib
 import os
+import socket
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from datetime import timedelta
@@ -157,6 +159,39 @@ def shutdown() -> None:
     """Leave the process group (if one was joined); the end of a torchrun entry point."""
     if dist.is_available() and dist.is_initialized():
         dist.destroy_process_group()
+
+
+# ---------------------------------------------------------------------------------- local launch
+def free_loopback_port() -> int:
+    """A TCP port on 127.0.0.1 free now (for a process group's rendezvous)."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _loopback_rank(rank: int, world_size: int, port: int, queue: Any, worker: Callable[..., Any],
+                   args: tuple[Any, ...]) -> None:
+    os.environ.update(RANK=str(rank), WORLD_SIZE=str(world_size), LOCAL_RANK=str(rank), MASTER_ADDR="127.0.0.1",
+                      MASTER_PORT=str(port), OMP_NUM_THREADS="1")
+    th.set_num_threads(1)
+    queue.put((rank, worker(rank, world_size, *args)))
+
+
+def spawn_loopback_ranks(worker: Callable[..., Any], world_size: int, *args: Any) -> dict[int, Any]:
+    """Run ``worker(rank, world_size, *args)`` (a module-level function; picklable arguments) in
+    ``world_size`` spawned processes placed as torchrun places them on one machine: its variables, the
+    rendezvous on a free 127.0.0.1 port, one thread each. The worker joins the group itself
+    (:func:`init_distributed`). Returns what each rank's worker returned (picklable), by rank.
+
+    :raises torch.multiprocessing.ProcessRaisedException: when a rank's worker raised.
+    """
+    import torch.multiprocessing as mp
+
+    context = mp.get_context("spawn")
+    queue = context.SimpleQueue()
+    mp.start_processes(_loopback_rank, args=(world_size, free_loopback_port(), queue, worker, args),
+                       nprocs=world_size, start_method="spawn")
+    return dict(queue.get() for _ in range(world_size))
 
 
 # ------------------------------------------------------------------------------------ collectives

@@ -11,10 +11,10 @@ import os
 import numpy as np
 import pytest
 import torch
-from distributed_util import files_under, join_as_rank, run_ranks
+from distributed_util import enter_rank_folder, files_under
 from test_sft_state import RECORDED, VARIANTS, _config, _recording
 
-from sb3_worldvln.distributed import module_digest
+from sb3_worldvln.distributed import module_digest, spawn_loopback_ranks
 from sb3_worldvln.model.tokenizer import MultiScaleQuantizer
 from sb3_worldvln.sft import DemoData, Trainer, collect_demonstrations
 from sb3_worldvln.sft.data import TokenCache, episode_range
@@ -50,8 +50,8 @@ class StepDigests(Hook):
                            seconds))
 
 
-def _worker(rank: int, world_size: int, port: int, queue, demos: str, root: str) -> None:
-    join_as_rank(rank, world_size, port, root)
+def _worker(rank: int, world_size: int, demos: str, root: str) -> dict:
+    enter_rank_folder(rank, root)
     from sb3_worldvln.distributed import init_distributed, shutdown
 
     try:
@@ -74,13 +74,13 @@ def _worker(rank: int, world_size: int, port: int, queue, demos: str, root: str)
         trainer.run(resume=True)
         result.update(resumed=resumed.steps, resumed_rng=trainer.state.rng.bit_generator.state,
                       resumed_samples=trainer.state.samples)
-        queue.put((rank, result))
+        return result
     finally:
         shutdown()
 
 
 def test_two_ranks_stay_identical_on_their_own_parts_and_only_rank_0_writes_then_one_resumes(demos, tmp_path):
-    results = run_ranks(_worker, 2, str(demos), str(tmp_path))
+    results = spawn_loopback_ranks(_worker, 2, str(demos), str(tmp_path))
     first, second = results[0], results[1]
     # Identical weights and one clock: the same steps, digests, averaged losses and step seconds.
     assert [s[:2] for s in first["steps"]] == [(p, i) for p in ("tokenizer", "teacher", "align", "main")
@@ -163,18 +163,18 @@ def test_parts_split_the_episodes_and_their_caches_join_to_the_whole(demos):
         Trainer(parts[0], os.devnull, _config(), progress=False)
 
 
-def _command_worker(rank: int, world_size: int, port: int, queue, demos: str, root: str) -> None:
-    join_as_rank(rank, world_size, port, root)
+def _command_worker(rank: int, world_size: int, demos: str, root: str) -> int:
+    enter_rank_folder(rank, root)
     from sb3_worldvln.cli import main
 
-    queue.put((rank, main(["sft", "--out", "run", "--demos", demos, "--episodes", "4", "--n-envs", "2", "--height",
-                           "32", "--width", "32", "--preset", "tiny", "--minutes", "0.02", "--min-main-steps", "2",
-                           "--final-eval", "0", "--no-teacher"])))
+    return main(["sft", "--out", "run", "--demos", demos, "--episodes", "4", "--n-envs", "2", "--height", "32",
+                 "--width", "32", "--preset", "tiny", "--minutes", "0.02", "--min-main-steps", "2", "--final-eval",
+                 "0", "--no-teacher"])
 
 
 def test_the_sft_command_under_torchrun_collects_once_and_writes_on_rank_0(tmp_path):
     demos = tmp_path / "demos"  # not there yet: rank 0 collects it while rank 1 waits, then both read it
-    assert run_ranks(_command_worker, 2, str(demos), str(tmp_path)) == {0: 0, 1: 0}
+    assert spawn_loopback_ranks(_command_worker, 2, str(demos), str(tmp_path)) == {0: 0, 1: 0}
     assert files_under(tmp_path / "rank1") == []
     report = json.loads((tmp_path / "rank0" / "run" / "history.json").read_text())
     assert report["world_size"] == 2 and report["demonstrations"]["episodes"] == 4
@@ -182,8 +182,8 @@ def test_the_sft_command_under_torchrun_collects_once_and_writes_on_rank_0(tmp_p
     assert json.loads((demos / "manifest.json").read_text())["complete"]
 
 
-def _failing_first_worker(rank: int, world_size: int, port: int, queue, root: str) -> None:
-    join_as_rank(rank, world_size, port, root)
+def _failing_first_worker(rank: int, world_size: int, root: str) -> str:
+    enter_rank_folder(rank, root)
     from sb3_worldvln.distributed import init_distributed, main_process_first, shutdown
 
     ctx = init_distributed("cpu", timeout_s=60)
@@ -191,14 +191,14 @@ def _failing_first_worker(rank: int, world_size: int, port: int, queue, root: st
         with main_process_first(ctx):
             if ctx.is_main:
                 raise ValueError("the collection failed")
-        queue.put((rank, "entered"))
+        return "entered"
     except (ValueError, RuntimeError) as error:
-        queue.put((rank, str(error)))
+        return str(error)
     finally:
         shutdown()
 
 
 def test_the_ranks_waiting_for_rank_0_fail_at_once_when_it_fails(tmp_path):
-    results = run_ranks(_failing_first_worker, 2, str(tmp_path))
+    results = spawn_loopback_ranks(_failing_first_worker, 2, str(tmp_path))
     assert results == {0: "the collection failed",
                        1: "rank 1: rank 0 failed in the work this rank waits for (see its error)"}

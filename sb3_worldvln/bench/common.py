@@ -6,7 +6,6 @@ import argparse
 import json
 import os
 import platform
-import socket
 import time
 from collections.abc import Callable, Sequence
 
@@ -83,13 +82,6 @@ def preset_names(text: str) -> list[str]:
     if unknown or not presets:
         raise UsageError(f"--presets {unknown or text!r} are not presets; valid: {sorted(PRESETS)}")
     return presets
-
-
-def free_loopback_port() -> int:
-    """A TCP port on 127.0.0.1 free now (for a spawned process group's rendezvous)."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def machine_setup(load_before: tuple[float, float, float]) -> dict:

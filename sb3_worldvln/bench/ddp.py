@@ -22,14 +22,7 @@ import os
 import time
 from typing import Any
 
-from sb3_worldvln.bench.common import (
-    free_loopback_port,
-    machine_setup,
-    positive_int,
-    preset_names,
-    print_table,
-    write_json,
-)
+from sb3_worldvln.bench.common import machine_setup, positive_int, preset_names, print_table, write_json
 from sb3_worldvln.errors import UsageError
 
 # The options of this benchmark, recorded as the report's setup (the parent's own entries are not).
@@ -47,12 +40,7 @@ def _grpo(args: argparse.Namespace, preset: str, seed: int):
                 policy_kwargs={"preset": preset})
 
 
-def _worker(rank: int, world_size: int, port: int, args: argparse.Namespace, preset: str, queue) -> None:
-    import torch as th
-
-    os.environ.update(RANK=str(rank), WORLD_SIZE=str(world_size), LOCAL_RANK=str(rank),
-                      MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port))
-    th.set_num_threads(1)
+def _worker(rank: int, world_size: int, args: argparse.Namespace, preset: str) -> dict[str, Any]:
     from sb3_worldvln.distributed import all_reduce_gradients, init_distributed, shutdown
 
     ctx = init_distributed("cpu")
@@ -72,21 +60,17 @@ def _worker(rank: int, world_size: int, port: int, args: argparse.Namespace, pre
         for _ in range(args.reps):
             all_reduce_gradients(model.policy.parameters(), ctx)
         reduce_s = (time.perf_counter() - start) / args.reps
-        queue.put((rank, {"step_ms": 1e3 * train_s / n_steps, "allreduce_ms": 1e3 * reduce_s if ctx.active else 0.0,
-                          "segments": int(model.rollout_buffer.valid.sum())}))
+        return {"step_ms": 1e3 * train_s / n_steps, "allreduce_ms": 1e3 * reduce_s if ctx.active else 0.0,
+                "segments": int(model.rollout_buffer.valid.sum())}
     finally:
         shutdown()
 
 
 def measure(args: argparse.Namespace, preset: str, world_size: int) -> dict[str, Any]:
     """One world size: rank 0's optimizer steps per second and the whole run's trained segments per second."""
-    import torch.multiprocessing as mp
+    from sb3_worldvln.distributed import spawn_loopback_ranks
 
-    context = mp.get_context("spawn")
-    queue = context.SimpleQueue()
-    mp.start_processes(_worker, args=(world_size, free_loopback_port(), args, preset, queue), nprocs=world_size,
-                       start_method="spawn")
-    ranks = dict(queue.get() for _ in range(world_size))
+    ranks = spawn_loopback_ranks(_worker, world_size, args, preset)
     step_ms = max(r["step_ms"] for r in ranks.values())  # the ranks step together; the slowest sets the pace
     segments_per_step = sum(r["segments"] for r in ranks.values()) / args.n_epochs / world_size
     return {"preset": preset, "world_size": world_size, "step_ms": step_ms,

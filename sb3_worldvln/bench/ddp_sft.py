@@ -23,14 +23,7 @@ import tempfile
 import time
 from typing import Any
 
-from sb3_worldvln.bench.common import (
-    free_loopback_port,
-    machine_setup,
-    positive_int,
-    preset_names,
-    print_table,
-    write_json,
-)
+from sb3_worldvln.bench.common import machine_setup, positive_int, preset_names, print_table, write_json
 
 # The options of this benchmark, recorded as the report's setup (the parent's own entries are not).
 SETUP = ("presets", "episodes", "height", "width", "batch_size", "warmup", "steps", "reps", "repeats", "seed")
@@ -51,13 +44,7 @@ def _step_seconds_hook():
     return StepSeconds()
 
 
-def _worker(rank: int, world_size: int, port: int, args: argparse.Namespace, preset: str, demos: str,
-            queue) -> None:
-    os.environ.update(RANK=str(rank), WORLD_SIZE=str(world_size), LOCAL_RANK=str(rank),
-                      MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port))
-    import torch
-
-    torch.set_num_threads(1)
+def _worker(rank: int, world_size: int, args: argparse.Namespace, preset: str, demos: str) -> dict[str, Any]:
     from sb3_worldvln.distributed import all_reduce_gradients, init_distributed, shutdown
     from sb3_worldvln.sft.data import DemoData
     from sb3_worldvln.sft.train import SFTConfig, Trainer
@@ -78,21 +65,18 @@ def _worker(rank: int, world_size: int, port: int, args: argparse.Namespace, pre
             all_reduce_gradients(params, ctx, weight=args.batch_size)
         reduce_ms = 1e3 * (time.perf_counter() - start) / args.reps
         timed = timer.seconds[args.warmup:]
-        queue.put((rank, {"seconds": timed, "allreduce_ms": reduce_ms if ctx.active else 0.0,
-                          "parameters": sum(p.numel() for p in params),
-                          "cache_seconds": trainer.state.phase_stats["cache"].seconds}))
+        return {"seconds": timed, "allreduce_ms": reduce_ms if ctx.active else 0.0,
+                "parameters": sum(p.numel() for p in params),
+                "cache_seconds": trainer.state.phase_stats["cache"].seconds}
     finally:
         shutdown()
 
 
 def measure(args: argparse.Namespace, preset: str, world_size: int, demos: str) -> dict[str, Any]:
     """One world size: the main phase's step time (rank 0's clock) and samples/s of all ranks."""
-    import torch.multiprocessing as mp
+    from sb3_worldvln.distributed import spawn_loopback_ranks
 
-    queue = mp.get_context("spawn").SimpleQueue()
-    mp.start_processes(_worker, args=(world_size, free_loopback_port(), args, preset, demos, queue),
-                       nprocs=world_size, start_method="spawn")
-    ranks = dict(queue.get() for _ in range(world_size))
+    ranks = spawn_loopback_ranks(_worker, world_size, args, preset, demos)
     seconds = ranks[0]["seconds"]
     samples = args.batch_size * world_size
     return {"preset": preset, "world_size": world_size, "step_ms_median": 1e3 * statistics.median(seconds),

@@ -9,14 +9,15 @@ import sys
 
 import pytest
 import yaml
-from distributed_util import free_port
+
+from sb3_worldvln.distributed import free_loopback_port
 
 
 def _torchrun(tmp_path, *command: str) -> subprocess.CompletedProcess:
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     return subprocess.run(
         [sys.executable, "-m", "torch.distributed.run", "--nnodes", "1", "--nproc_per_node", "2",
-         "--master_addr", "127.0.0.1", "--master_port", str(free_port()), "-m", "sb3_worldvln.cli", *command],
+         "--master_addr", "127.0.0.1", "--master_port", str(free_loopback_port()), "-m", "sb3_worldvln.cli", *command],
         cwd=tmp_path, env=env, capture_output=True, text=True, timeout=240)
 
 

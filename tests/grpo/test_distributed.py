@@ -7,7 +7,7 @@ import pathlib
 
 import pytest
 import torch as th
-from distributed_util import files_under, join_as_rank, run_ranks
+from distributed_util import enter_rank_folder, files_under
 from stable_baselines3.common.callbacks import BaseCallback
 
 pytest.importorskip("sb3_worldvln.envs.vec_env")
@@ -15,7 +15,12 @@ pytest.importorskip("sb3_worldvln.policy")
 
 from sb3_worldvln.cli import build_parser  # noqa: E402
 from sb3_worldvln.commands.train import config_of  # noqa: E402
-from sb3_worldvln.distributed import DistContext, all_reduce_gradients, module_digest  # noqa: E402
+from sb3_worldvln.distributed import (  # noqa: E402
+    DistContext,
+    all_reduce_gradients,
+    module_digest,
+    spawn_loopback_ranks,
+)
 from sb3_worldvln.errors import UsageError  # noqa: E402
 from sb3_worldvln.grpo.distributed_train import DistributedTrainConfig, train  # noqa: E402
 
@@ -92,9 +97,9 @@ def _reduce_check(ctx: DistContext) -> dict:
     return {"a": a.grad.tolist(), "b": b.grad.tolist(), "c": c.grad}
 
 
-def _worker(rank: int, world_size: int, port: int, queue, root: str, algo: str) -> None:
-    """One torchrun-like rank: torchrun's variables, its own working directory, a training run."""
-    join_as_rank(rank, world_size, port, root)
+def _worker(rank: int, world_size: int, root: str, algo: str) -> dict:
+    """One torchrun-like rank: its own working directory, a training run."""
+    enter_rank_folder(rank, root)
     from sb3_worldvln.distributed import init_distributed, shutdown
 
     try:
@@ -102,14 +107,14 @@ def _worker(rank: int, world_size: int, port: int, queue, root: str, algo: str) 
         recorder = Recorder()
         # Every writer on: tensorboard, checkpoints after every rollout, the model at the end.
         train(_config(algo, rank, tensorboard=True, checkpoint_every=1), recorder)
-        queue.put((rank, {**recorder.result(), "reduced": reduced}))
+        return {**recorder.result(), "reduced": reduced}
     finally:
         shutdown()
 
 
 @pytest.mark.parametrize("algo", ["grpo", "ppo"])
 def test_two_ranks_stay_identical_and_only_rank_0_writes(tmp_path, algo):
-    results = run_ranks(_worker, 2, str(tmp_path), algo)
+    results = spawn_loopback_ranks(_worker, 2, str(tmp_path), algo)
     first, second = results[0], results[1]
     assert len(first["steps"]) >= 2, first["steps"]
     assert first["steps"] == second["steps"], "the ranks' weights differ after an optimizer step"
