@@ -47,6 +47,8 @@ import torch as th
 import torch.distributed as dist
 from torch import nn
 
+from sb3_worldvln.devices import resolve_device
+
 # A bucket's size bound (bytes), DDP's default: large enough that per-call latency is amortised,
 # small enough that the flat copy does not double a big model's memory.
 BUCKET_BYTES = 25 * 2**20
@@ -112,7 +114,7 @@ def torchrun_placement() -> tuple[int, int, int]:
 def rank_device(device: th.device | str, local_rank: int) -> th.device:
     """The device of a rank: ``"auto"`` is CUDA where available, and a CUDA device without an index
     is the GPU ``local_rank`` (one GPU per process, as torchrun's ``--nproc_per_node`` lays them out)."""
-    device = th.device("cuda" if device == "auto" and th.cuda.is_available() else "cpu" if device == "auto" else device)
+    device = resolve_device("auto") if device == "auto" else th.device(device)
     if device.type == "cuda" and device.index is None:
         device = th.device("cuda", local_rank)
     return device
