@@ -189,11 +189,19 @@ def spawn_loopback_ranks(worker: Callable[..., Any], world_size: int, *args: Any
     """
     import torch.multiprocessing as mp
 
-    context = mp.get_context("spawn")
-    queue = context.SimpleQueue()
-    mp.start_processes(_loopback_rank, args=(world_size, free_loopback_port(), queue, worker, args),
-                       nprocs=world_size, start_method="spawn")
-    return dict(queue.get() for _ in range(world_size))
+    queue = mp.get_context("spawn").SimpleQueue()
+    ranks = mp.start_processes(_loopback_rank, args=(world_size, free_loopback_port(), queue, worker, args),
+                               nprocs=world_size, start_method="spawn", join=False)
+    # Read while the ranks run: a result larger than the pipe's buffer (64 KiB) blocks its rank's put,
+    # so reading only once every rank has exited would wait forever.
+    results: dict[int, Any] = {}
+    finished = False
+    while not finished:
+        finished = ranks.join(timeout=0.05)  # raises as soon as a rank has raised
+        while not queue.empty():
+            rank, result = queue.get()
+            results[rank] = result
+    return results
 
 
 # ------------------------------------------------------------------------------------ collectives
