@@ -48,6 +48,7 @@ import torch.distributed as dist
 from torch import nn
 
 from sb3_worldvln.devices import resolve_device
+from sb3_worldvln.errors import UsageError
 
 # A bucket's size bound (bytes), DDP's default: large enough that per-call latency is amortised,
 # small enough that the flat copy does not double a big model's memory.
@@ -113,10 +114,18 @@ def torchrun_placement() -> tuple[int, int, int]:
 
 def rank_device(device: th.device | str, local_rank: int) -> th.device:
     """The device of a rank: ``"auto"`` is CUDA where available, and a CUDA device without an index
-    is the GPU ``local_rank`` (one GPU per process, as torchrun's ``--nproc_per_node`` lays them out)."""
+    is the GPU ``local_rank`` (one GPU per process, as torchrun's ``--nproc_per_node`` lays them out).
+
+    :raises UsageError: a ``local_rank`` past the machine's GPUs (one line; CUDA's own error is an
+        "invalid device ordinal" deep inside the process group's start).
+    """
     device = resolve_device("auto") if device == "auto" else th.device(device)
     if device.type == "cuda" and device.index is None:
         device = th.device("cuda", local_rank)
+    if device.type == "cuda" and device.index >= th.cuda.device_count():
+        raise UsageError(f"the process with LOCAL_RANK={local_rank} would drive GPU {device.index}, but this machine "
+                         f"has {th.cuda.device_count()} CUDA device(s); start at most that many processes per node "
+                         "(torchrun --nproc_per_node)")
     return device
 
 

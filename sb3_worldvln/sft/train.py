@@ -126,12 +126,11 @@ def stage1_device(name: str, local_rank: int = 0, flag: str = "SFTConfig.device"
     :raises UsageError: for a name that is no device of this machine, or a ``local_rank`` past its GPUs
         (one line).
     """
-    device = rank_device(resolve_device(name, flag), local_rank)
-    if device.type == "cuda" and device.index >= torch.cuda.device_count():
-        raise UsageError(f"{flag} {name!r}: the process with LOCAL_RANK={local_rank} would drive GPU {device.index}, "
-                         f"but this machine has {torch.cuda.device_count()} CUDA device(s); start at most that "
-                         "many processes per node (torchrun --nproc_per_node)")
-    return device
+    device = resolve_device(name, flag)  # its errors name the flag already
+    try:
+        return rank_device(device, local_rank)
+    except UsageError as err:
+        raise UsageError(f"{flag} {name!r}: {err}") from None
 
 
 def host_scalars(losses: dict[str, torch.Tensor]) -> dict[str, float]:
