@@ -79,14 +79,15 @@ class MiniLMEncoder(nn.Module):
     Deterministic (no dropout, whatever the mode) and without gradients, so :meth:`forward` caches
     each distinct instruction's outputs: an LRU of up to ``cache_size`` rows, keyed by the row's
     ids up to the last non-padding one (outputs do not depend on how much padding follows: it is masked).
-    A row takes 1.5 KB per token (~30 KB for a typical 20-token instruction), so the default 2,048
-    rows hold about 60 MB, at most 150 MB with 48-token rows; 2,048 covers the distinct instructions of
-    stage 1's default 2,000 demonstration episodes.
+    A row takes 1.5 KB per token (~30 KB for a typical 20-token instruction), so the default 16,384
+    rows hold about 500 MB when full. The cache must cover the distinct instructions of stage 1's
+    demonstrations (one per episode, 6,000 in the 2-hour recipe): with a smaller cache stage 1 samples
+    evicted rows again and again and pays the encoder on most steps.
 
     :param cache_size: instructions kept; 0 disables the cache.
     """
 
-    def __init__(self, cache_size: int = 2048) -> None:
+    def __init__(self, cache_size: int = 16384) -> None:
         super().__init__()
         # Buffer names cannot hold dots; ``_names`` maps them back to the checkpoint's keys.
         self._names = {}
