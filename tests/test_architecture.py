@@ -22,7 +22,7 @@ LAYERS: dict[str, tuple[int, tuple[str, ...]]] = {
     "model": (1, ("sb3_worldvln.model",)),
     "envs": (1, ("sb3_worldvln.envs",)),
     "base": (0, ("sb3_worldvln.io", "sb3_worldvln.errors", "sb3_worldvln.data_files", "sb3_worldvln.config_args",
-                  "sb3_worldvln.devices")),
+                  "sb3_worldvln.devices", "sb3_worldvln.pretrained")),
 }
 # The package itself (not a prefix: it would cover every module): the env ids, and GRPO and make_vec_env
 # on first use, so it sits with training.

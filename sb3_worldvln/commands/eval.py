@@ -3,8 +3,9 @@
     sb3-worldvln eval --model runs/model.zip --suite uavflow --split test --instructions fixed,open,heldout \\
         --episodes 100 --seeds 0 1 2 --json results.json --markdown results.md
 
-``--model`` is an SB3 zip saved by GRPO or PPO (stage-1 SFT checkpoints are PPO zips), or one of the
-baselines ``oracle``, ``hover``, ``random``. The env is configured from the model's spaces (frame size,
+``--model`` is an SB3 zip saved by GRPO or PPO (stage-1 SFT checkpoints are PPO zips), ``pretrained:NAME``
+(a model shipped with the package, :mod:`sb3_worldvln.pretrained`), or one of the baselines ``oracle``,
+``hover``, ``random``. The env is configured from the model's spaces (frame size,
 context frames, K, instruction length, vocabulary), so a model trained at 32x32 is evaluated at 32x32.
 
 Seeds: each seed sets Python's, NumPy's and torch's RNGs (and the random baseline's). Episodes are exact
@@ -46,6 +47,7 @@ import numpy as np
 
 from sb3_worldvln import episodes as loop
 from sb3_worldvln import evaluation as ev
+from sb3_worldvln import pretrained
 from sb3_worldvln.checkpoints import load_model, model_env_config
 from sb3_worldvln.distributions import DETERMINISTIC_MODES
 from sb3_worldvln.envs import AERIAL_VLN_IDS, HIGHWAY_IDS
@@ -71,8 +73,8 @@ ENV_DEFAULT_STYLE = "default"
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--model", required=True,
-                        help="path of an SB3 zip (GRPO, PPO or stage-1 SFT), or a baseline: "
-                             f"{', '.join(ev.BASELINES)}")
+                        help="path of an SB3 zip (GRPO, PPO or stage-1 SFT), pretrained:NAME (a model shipped "
+                             f"with the package, docs/pretrained.md), or a baseline: {', '.join(ev.BASELINES)}")
     parser.add_argument("--suite", default=None, help=f"task suite: {' or '.join(SUITES)} (default: uavflow)")
     parser.add_argument("--env", default=None, metavar="ID",
                         help=f"env id instead of --suite: {', '.join(PACKAGE_IDS)}, or a user's env as "
@@ -109,7 +111,7 @@ def run(args: argparse.Namespace) -> int:
         from sb3_worldvln.devices import resolve_device  # here: it imports torch, which a baseline never needs
 
         device = str(resolve_device(args.device))
-        model = None if args.model in ev.BASELINES else load_model(args.model, device)
+        model = None if args.model in ev.BASELINES else load_model(pretrained.resolve(args.model), device)
         env_config = _env_config(args, model)
         if args.deterministic_mode is not None:
             _set_deterministic_mode(model, args.deterministic_mode)

@@ -24,7 +24,8 @@ import numpy as np
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--model", default="hover",
-                        help="'hover', 'random', or the path of an SB3 .zip saved by GRPO, PPO or sft")
+                        help="'hover', 'random', the path of an SB3 .zip saved by GRPO, PPO or sft, or "
+                             "pretrained:NAME (a model shipped with the package)")
     parser.add_argument("--connect", default="udpin://127.0.0.1:14540", help="MAVLink URI of the vehicle")
     parser.add_argument("--camera", default="0", help="OpenCV source: device index, file or RTSP/HTTP URL")
     parser.add_argument("--instruction", required=True, help="what the vehicle should do")
@@ -66,10 +67,11 @@ def _load(args: argparse.Namespace) -> tuple[object | None, dict[str, int]]:
         return None, {}
     import torch
 
+    from sb3_worldvln import pretrained
     from sb3_worldvln.checkpoints import load_model, model_env_config
 
     torch.set_num_threads(args.threads)
-    model = load_model(args.model, device="cpu")
+    model = load_model(pretrained.resolve(args.model), device="cpu")
     try:
         return model, model_env_config(model)
     except ValueError as e:

@@ -17,6 +17,7 @@ import os
 
 import numpy as np
 
+from sb3_worldvln import pretrained
 from sb3_worldvln.envs.instructions import STYLES
 from sb3_worldvln.envs.spaces import interface_fields
 from sb3_worldvln.episodes import run_episodes
@@ -122,7 +123,8 @@ def write_probe(result: dict, out_dir: str | os.PathLike, stem: str, scale: int 
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--model", required=True, help="a stage-1 (or PPO / GRPO) model zip with a WorldVLNPolicy")
+    parser.add_argument("--model", required=True, help="a stage-1 (or PPO / GRPO) model zip with a WorldVLNPolicy, "
+                                                       "or pretrained:NAME (a model shipped with the package)")
     parser.add_argument("--suite", default="uavflow", choices=sorted(SUITE_ALIASES))
     parser.add_argument("--episode-id", type=int, default=0)
     parser.add_argument("--split", default="test", choices=("train", "val", "test"))
@@ -163,10 +165,11 @@ def _load_checked(args: argparse.Namespace):
         raise UsageError(f"--episode-id {args.episode_id}: {err}") from None
     if args.scale < 1:
         raise UsageError(f"--scale {args.scale} must be >= 1")
-    if not os.path.isfile(args.model):
+    path = pretrained.resolve(args.model)
+    if not os.path.isfile(path):
         raise UsageError(f"--model {args.model!r}: no such file; imagine needs a model zip with a WorldVLNPolicy "
                          "(the baselines have no world model to imagine with)")
-    model = load_model(args.model)
+    model = load_model(path)
     if not callable(getattr(model.policy, "sample_segment", None)):
         raise UsageError(f"--model {args.model!r} holds a {type(model.policy).__name__}; imagine needs a "
                          "WorldVLNPolicy (its world model predicts the latents it decodes)")

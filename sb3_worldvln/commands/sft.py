@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import os
 
+from sb3_worldvln import pretrained
 from sb3_worldvln.errors import UsageError
 from sb3_worldvln.evaluation import SUITE_ALIASES
 
@@ -62,9 +63,10 @@ def _sft_args():
                                     help="freeze the tokenizer where its phase ends, not at its best smoothed "
                                          "reconstruction (the behaviour of runs before tokenizer_keep_best)"),
         "tokenizer_from": Flag(metavar="ZIP",
-                               help="freeze this model zip's tokenizer instead of training one (the tokenizer "
-                                    "phase is skipped; for A/B runs that should read the same tokens; another "
-                                    "run's OUT/tokenizer.zip exists once its tokenizer phase ends)"),
+                               convert=lambda spec: spec and pretrained.resolve(spec, "--tokenizer-from"),
+                               help="freeze this model zip's (or pretrained:NAME's) tokenizer instead of training "
+                                    "one (the tokenizer phase is skipped; for A/B runs that should read the same "
+                                    "tokens; another run's OUT/tokenizer.zip exists once its tokenizer phase ends)"),
         "eval_every_minutes": Flag(option="--eval-every", help="validation SR every N minutes of the main phase "
                                                                "(no policy exists before it; 0: never)"),
         "eval_episodes": Flag(help="episodes per periodic validation"),

@@ -30,6 +30,7 @@ from stable_baselines3.common.callbacks import BaseCallback, CheckpointCallback
 from stable_baselines3.common.on_policy_algorithm import OnPolicyAlgorithm
 from stable_baselines3.common.type_aliases import MaybeCallback
 
+from sb3_worldvln import pretrained
 from sb3_worldvln.distributed import DistContext, init_distributed, main_process_only
 
 ALGOS = ("grpo", "ppo")
@@ -55,7 +56,8 @@ class DistributedTrainConfig:
     :param seed: base seed; rank r uses ``seed + r``.
     :param save_path: rank 0's output folder.
     :param checkpoint_every: timesteps (all ranks) between checkpoints; 0: none.
-    :param init: an SB3 zip (stage 1, PPO or GRPO) to start the policy from; None: random.
+    :param init: an SB3 zip (stage 1, PPO or GRPO) or ``pretrained:NAME`` (a model shipped with the package,
+        :mod:`sb3_worldvln.pretrained`) to start the policy from; None: random.
     :param algo_kwargs: further constructor arguments of the algorithm (``kl_coef``, ``advantage_mode`` ...).
     :param device: ``"auto"``, ``"cpu"`` or ``"cuda"`` (rank r drives GPU ``LOCAL_RANK``).
     :param tensorboard: write tensorboard logs under ``save_path/tensorboard``.
@@ -95,6 +97,8 @@ class DistributedTrainConfig:
             raise ValueError(f"n_envs={self.n_envs} must be a multiple of group_size={self.group_size} for GRPO")
         if self.ray_actors < 0 or (self.ray_actors and self.n_envs % self.ray_actors):
             raise ValueError(f"ray_actors={self.ray_actors!r} must be 0 (no Ray) or divide n_envs={self.n_envs}")
+        if self.init:  # an unknown pretrained name fails here, before any env is built
+            pretrained.resolve(self.init, "init")
 
     @classmethod
     def from_yaml(cls, path: str | pathlib.Path, **overrides: Any) -> DistributedTrainConfig:
@@ -137,7 +141,8 @@ def callbacks_of(config: DistributedTrainConfig, ctx: DistContext) -> list[BaseC
 
     callbacks: list[BaseCallback] = []
     if config.init:
-        callbacks.append(InitFromCheckpoint(config.init))  # every rank reads it; rank 0's is broadcast
+        # every rank reads it; rank 0's is broadcast
+        callbacks.append(InitFromCheckpoint(pretrained.resolve(config.init, "init")))
     if config.checkpoint_every and ctx.is_main:
         every = max(1, config.checkpoint_every // (config.n_envs * ctx.world_size))  # in steps of one rank's envs
         callbacks.append(CheckpointCallback(every, str(pathlib.Path(config.save_path) / "checkpoints"),
