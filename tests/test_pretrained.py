@@ -228,6 +228,9 @@ def test_full_test_figures_are_recorded_from_eval_json(released, tmp_path, capsy
     test = pretrained.info("tiny", released)["scores"]["test"]
     assert (test["episodes"], list(test["rows"])) == (whole, ["fixed", "open", "heldout"])
     assert test["rows"]["heldout"]["classes"] == {"turn": 33.3}
+    table = pretrained.format_table(released).splitlines()
+    assert table[2].startswith("| tiny | uavflow | tiny | hashed-v1 |") and "| test, 2 episodes |" in table[2]
+    assert table[3].endswith(f"| test, {whole} episodes | 50.0 | 50.0 | 50.0 |")
     pretrained.path("tiny", released)  # the zip is untouched
 
     files[0].write_text(json.dumps(_report(60, ("fixed",))))
@@ -251,6 +254,9 @@ def test_every_shipped_model_is_registered_intact_small_and_in_the_wheel():
     for file in files:
         assert file.stat().st_size <= pretrained.MAX_BYTES, f"{file.name} is over 10 MB: the wheel ships it"
         assert file.name == pretrained.REGISTRY or any(fnmatch.fnmatch(file.name, p) for p in patterns), file.name
+    if (ROOT / ".git").exists():  # the repository ignores *.zip, but not these
+        ignored = subprocess.run(["git", "check-ignore", "-q", "sb3_worldvln/pretrained/any.zip"], cwd=ROOT, timeout=60)
+        assert ignored.returncode == 1, "git ignores sb3_worldvln/pretrained/*.zip: a release would not be committed"
     registered = {pretrained.info(name)["file"] for name in pretrained.names()}
     assert {f.name for f in files if f.suffix == ".zip"} == registered, "every shipped zip is a registered model"
     for name in pretrained.names():

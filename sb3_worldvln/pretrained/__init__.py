@@ -148,3 +148,18 @@ def slice_eval_argv(model: str, suite: str, styles: list[str], episodes: int = S
     recorded slice: the test split's first ``episodes`` episodes, deterministic, one row per style."""
     return ["eval", "--model", model, "--suite", suite, "--split", SLICE_SPLIT, "--episodes", str(episodes),
             "--instructions", ",".join(styles)]
+
+
+def format_table(folder: str | os.PathLike | None = None) -> str:
+    """Markdown table of every registered model and its recorded SR (%) per instruction style, on the
+    slice and, where recorded, on the whole test split (``python -m sb3_worldvln.pretrained`` prints it)."""
+    styles = ("fixed", "open", "heldout")
+    lines = ["| Model | Suite | Preset | Tokenizer | Size (MB) | Measured on | " + " | ".join(styles) + " |",
+             "|---|---|---|---|---|---|" + "---|" * len(styles)]
+    for name, entry in sorted(registry(folder).items()):
+        for scores in (entry["scores"][key] for key in ("slice", "test") if key in entry["scores"]):
+            cells = [f"{scores['rows'][s]['sr']:.1f}" if s in scores["rows"] else "-" for s in styles]
+            lines.append(f"| {name} | {entry['suite']} | {entry['preset']} | {entry['tokenizer']} | "
+                         f"{entry['size'] / 1e6:.1f} | {scores['split']}, {scores['episodes']} episodes | "
+                         + " | ".join(cells) + " |")
+    return "\n".join(lines)
