@@ -44,6 +44,8 @@ STYLES = ("fixed", "open", "heldout")
 """The styles measured on the slice: the Fixed templates, the train phrasings, the held-out ones."""
 # SB3 attributes of the last rollout, saved in the zip's data: n_envs frames each, of no use to a load.
 ROLLOUT_STATE = ("_last_obs", "_last_original_obs", "_last_episode_starts")
+# Extras of sb3-worldvln a model of each tokenizer needs to load (the others need none).
+EXTRAS = {"minilm-v1": ["minilm"]}
 # history.json entries (written by sft beside model.zip) that describe the run, copied into the entry.
 HISTORY_KEYS = ("demonstrations", "world_size", "main_samples_per_s")
 
@@ -221,7 +223,8 @@ def describe(model, args: argparse.Namespace, file: str, data: bytes) -> dict[st
         print("[release] warning: no --command: the entry records no command line for how it was trained")
     entry = {
         "file": file, "suite": args.suite, "algo": type(model).__name__, "preset": model.policy_kwargs.get("preset"),
-        "tokenizer": fields["tokenizer"], "height": fields["height"], "width": fields["width"],
+        "tokenizer": fields["tokenizer"], "extras": EXTRAS.get(fields["tokenizer"], []),
+        "height": fields["height"], "width": fields["width"],
         "trained_with": args.command, "sha256": hashlib.sha256(data).hexdigest(), "size": len(data),
         "released": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d"), "torch": torch.__version__,
     }

@@ -74,9 +74,12 @@ def names(folder: str | os.PathLike | None = None) -> list[str]:
 
 def info(name: str, folder: str | os.PathLike | None = None) -> dict[str, Any]:
     """A copy of ``name``'s registry entry: ``file``, ``suite``, ``algo``, ``preset``, ``tokenizer``,
-    ``height``/``width`` (pixels), ``trained_with`` (the command line), ``sha256``, ``size`` (bytes),
-    ``torch`` (the version that measured the scores) and ``scores`` (``slice`` and, when recorded,
-    ``test``: ``split``, ``episodes``, ``rows``: style -> ``sr``, ``sr_1m``, ``ne``, ``ndtw``, ``classes``).
+    ``extras`` (of sb3-worldvln, needed to load it: ``minilm`` for the MiniLM tokenizer), ``height``/``width``
+    (pixels), ``trained_with`` (the command line), ``sha256``, ``size`` (bytes),
+    ``released`` (UTC date), ``torch`` (the version that measured the scores), ``training`` (from the run's
+    ``history.json`` where sft wrote one beside the zip: demonstrations, each phase's steps and seconds) and
+    ``scores`` (``slice`` and, when recorded, ``test``: ``split``, ``episodes``, ``rows``: style -> ``sr``,
+    ``sr_1m``, ``ne``, ``ndtw`` and ``classes``, the SR per class).
 
     :raises UsageError: (a ValueError) naming the valid names, for a name that is not registered.
     """
