@@ -57,7 +57,7 @@ class DistributedTrainConfig:
     :param save_path: rank 0's output folder.
     :param checkpoint_every: timesteps (all ranks) between checkpoints; 0: none.
     :param init: an SB3 zip (stage 1, PPO or GRPO) or ``pretrained:NAME`` (a model shipped with the package,
-        :mod:`sb3_worldvln.pretrained`) to start the policy from; None: random.
+        see docs/pretrained) to start the policy from; None: random.
     :param algo_kwargs: further constructor arguments of the algorithm (``kl_coef``, ``advantage_mode`` ...).
     :param device: ``"auto"``, ``"cpu"`` or ``"cuda"`` (rank r drives GPU ``LOCAL_RANK``).
     :param tensorboard: write tensorboard logs under ``save_path/tensorboard``.
