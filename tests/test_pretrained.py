@@ -69,8 +69,9 @@ def test_unknown_missing_and_altered_models_are_one_line_errors(tmp_path):
             pretrained.path(name, tmp_path)
         errors.append(str(err.value))
     assert all("\n" not in e for e in errors)
-    with pytest.raises(ValueError, match="must be lowercase letters"):
-        pretrained.register("Bad Name", {}, tmp_path)
+    for bad in ("Bad Name", "small.v2"):
+        with pytest.raises(ValueError, match="must be lowercase letters"):
+            pretrained.register(bad, {}, tmp_path)
 
 
 def test_resolve_passes_paths_through_and_names_the_flag(tmp_path):

@@ -43,7 +43,8 @@ SLICE_SPLIT = "test"
 SLICE_EPISODES = 60
 """The recorded slice: the first 60 episodes of the test split in ``eval``'s class-balanced order,
 deterministic actions (``sb3-worldvln eval --split test --episodes 60``)."""
-NAME_PATTERN = re.compile(r"[a-z0-9][a-z0-9.-]*")
+NAME_PATTERN = re.compile(r"[a-z0-9][a-z0-9-]*")
+"""Names are file stems and table labels: no dots (``eval`` labels a model by its file name's stem)."""
 
 
 def _folder(folder: str | os.PathLike | None) -> Path:
@@ -131,9 +132,9 @@ def sha256_of(file: str | os.PathLike) -> str:
 
 
 def check_name(name: str) -> None:
-    """:raises UsageError: for a name that is not lowercase letters, digits, dots and dashes."""
+    """:raises UsageError: for a name that is not lowercase letters, digits and dashes."""
     if not NAME_PATTERN.fullmatch(name):
-        raise UsageError(f"pretrained model name {name!r} must be lowercase letters, digits, '.' and '-' "
+        raise UsageError(f"pretrained model name {name!r} must be lowercase letters, digits and '-' "
                          "(e.g. uavflow-small)")
 
 
