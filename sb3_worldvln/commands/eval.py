@@ -5,8 +5,8 @@
 
 ``--model`` is an SB3 zip saved by GRPO or PPO (stage-1 SFT checkpoints are PPO zips), ``pretrained:NAME``
 (a model shipped with the package, :mod:`sb3_worldvln.pretrained`), or one of the baselines ``oracle``,
-``hover``, ``random``. The env is configured from the model's spaces (frame size,
-context frames, K, instruction length, vocabulary), so a model trained at 32x32 is evaluated at 32x32.
+``hover``, ``random``. The env is configured from the model's spaces (frame size, context frames, K,
+instruction length, vocabulary), so a model trained at 32x32 is evaluated at 32x32.
 
 Seeds: each seed sets Python's, NumPy's and torch's RNGs (and the random baseline's). Episodes are exact
 resets of fixed ids, so a deterministic policy scores the same under every seed; ``--stochastic``
