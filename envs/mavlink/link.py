@@ -12,7 +12,8 @@ inside the I/O thread and must never block).
 Autopilots send HEARTBEAT at 1 Hz and nothing extra on a change, so a mode or arming change shows
 up to a second after its COMMAND_ACK: confirmations wait at least :data:`CONFIRM_WAIT_S` per attempt.
 A refusal's :class:`CommandError` quotes the STATUSTEXT the vehicle sent around it (PX4 explains
-there why), and a missing COMMAND_ACK on a link signed on one side only says so.
+there why), and a missing COMMAND_ACK or HEARTBEAT on a link signed on one side only (either side)
+says so.
 
 Setpoints are absolute ``MAV_FRAME_LOCAL_NED`` position + yaw: PX4 rejects BODY_OFFSET_NED and
 ArduPilot re-applies offsets when a setpoint is resent, so body-frame goals are converted on this side
@@ -207,6 +208,7 @@ class MAVLinkLink:
         self.setpoints_blocked = 0
         self._last_hb_sent = -math.inf
         self._last_sp_sent = -math.inf
+        self.signing_rejects = 0  # packets that failed our signing check (pymavlink counts unsigned ones nowhere)
 
     # ------------------------------------------------------------------ lifecycle
     def connect(self) -> MAVLinkLink:
@@ -223,11 +225,10 @@ class MAVLinkLink:
                 return self
             time.sleep(0.01)
         self.close()
-        raise TimeoutError(
-            f"no autopilot HEARTBEAT on {self.config.uri} within {self.config.connect_timeout_s:.1f} s; "
-            "check that the vehicle is powered, the URI direction (udpin vs udpout) and port, and that "
-            "both sides use the same signing key"
-        )
+        hint = self._signing_hint() or ("; check that the vehicle is powered, the URI direction (udpin vs "
+                                        "udpout) and port, and that both sides use the same signing key")
+        raise TimeoutError(f"no autopilot HEARTBEAT on {self.config.uri} within "
+                           f"{self.config.connect_timeout_s:.1f} s{hint}")
 
     def close(self) -> None:
         """Stop the I/O thread (joins for at most 2 s) and close the socket. Idempotent."""
@@ -338,14 +339,15 @@ class MAVLinkLink:
                            f"attempts of {timeout_s:.2f} s on {self.config.uri}{self._signing_hint()}")
 
     def _signing_hint(self) -> str:
-        """Why commands may go unanswered when only one side signs (empty when nothing suggests it)."""
-        signing = self._conn.mav.signing
-        if self.config.signing_key is None and signing.sig_count > 0:
+        """Why the vehicle may seem silent when only one side signs, or the keys differ (empty when
+        nothing suggests it): a keyless link sees signed packets, or a keyed link rejects packets."""
+        if self.config.signing_key is None and self._conn.mav.signing.sig_count > 0:
             return ("; the vehicle signs its packets (MAVLink 2 signing) and this link has no signing key, so "
                     "the vehicle probably ignores our unsigned commands: pass the vehicle's signing_key")
-        if self.config.signing_key is not None and signing.reject_count + signing.badsig_count > 0:
-            return ("; packets from the vehicle failed our MAVLink 2 signing check: check that both sides use "
-                    "the same signing key")
+        if self.config.signing_key is not None and self.signing_rejects > 0:
+            return (f"; {self.signing_rejects} packets from the vehicle failed this link's MAVLink 2 signing "
+                    "check (unsigned, or signed with another key): give the vehicle this signing key, or "
+                    "connect without one")
         return ""
 
     def texts_since(self, t0: float) -> list[str]:
@@ -457,6 +459,7 @@ class MAVLinkLink:
             for m in msgs:
                 kind = m.get_type()
                 if kind == "BAD_DATA":
+                    self.signing_rejects += "signature" in str(getattr(m, "reason", "")).lower()
                     continue
                 src = m.get_srcSystem()
                 if kind == "HEARTBEAT":

@@ -144,9 +144,41 @@ def test_wrong_key_client_changes_nothing(make_sim):
     assert sim.stats.commands.total() == 0 and sim.stats.rejected_packets >= 20
 
 
-def test_wrong_key_link_cannot_even_connect(make_sim):
-    sim = make_sim(signing_key=KEY_A, require_signing=True)
+@pytest.mark.parametrize("vehicle_key", [KEY_A, None], ids=["other_key", "vehicle_unsigned"])
+def test_keyed_link_to_a_vehicle_without_its_key_names_signing(make_sim, vehicle_key):
+    """The other one-sided case: this link signs and checks, the vehicle signs with another key or not at
+    all, so every HEARTBEAT fails our check and connect() says why instead of blaming the URI."""
+    sim = make_sim(signing_key=vehicle_key, require_signing=vehicle_key is not None)
     link = MAVLinkLink(LinkConfig(uri=f"udpout://127.0.0.1:{sim.port}", signing_key=KEY_B,
-                                  connect_timeout_s=0.5))
-    with pytest.raises(TimeoutError, match="signing key"):
+                                  connect_timeout_s=1.5))
+    with pytest.raises(TimeoutError, match=r"no autopilot HEARTBEAT.*\d+ packets from the vehicle failed this "
+                                           r"link's MAVLink 2 signing check \(unsigned, or signed with another key"):
         link.connect()
+
+
+def test_unreachable_vehicle_timeout_does_not_blame_signing(free_port):
+    link = MAVLinkLink(LinkConfig(uri=f"udpout://127.0.0.1:{free_port}", signing_key=KEY_A, connect_timeout_s=0.3))
+    with pytest.raises(TimeoutError, match="URI direction") as err:
+        link.connect()
+    assert "failed this link's" not in str(err.value)
+
+
+@pytest.mark.parametrize("what", ["mode", "arming"])
+def test_confirmations_wait_for_the_1hz_heartbeat_without_resending(make_sim, make_link, what):
+    """Against a vehicle that sends HEARTBEAT at 1 Hz and nothing extra (plus 0.1 s latency each way),
+    a change commanded just after a HEARTBEAT shows about a second later: the confirmation budget
+    waits for it, so the command goes out once and is not re-sent as if it had been lost."""
+    sim = make_sim(latency_s=0.1)
+    link = make_link(sim)
+    seen = link.state.t_heartbeat
+    link.wait_for(lambda s: s.t_heartbeat > seen, 2.0, "a fresh HEARTBEAT")
+    t0 = time.monotonic()
+    if what == "mode":
+        link.set_mode("POSCTL")
+        command = mavlink.MAV_CMD_DO_SET_MODE
+    else:
+        link.arm()
+        command = mavlink.MAV_CMD_COMPONENT_ARM_DISARM
+    elapsed = time.monotonic() - t0
+    assert 0.7 < elapsed < 1.6, elapsed  # the next 1 Hz HEARTBEAT confirmed it, not an extra one
+    assert sim.stats.commands[command] == 1

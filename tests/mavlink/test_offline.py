@@ -53,11 +53,9 @@ def test_without_the_guards_margin_the_inertia_would_breach():
     assert result.worst_margin_m < 0.0  # the overshoot is real: the margin is what absorbs it
 
 
-@pytest.mark.parametrize("lenient", [True])
-def test_a_vehicle_without_inertia_stops_on_the_clipped_target(lenient):
-    result = fly_offline(adversarial(40), _config(4.0), SimVehicleConfig(max_speed_m_s=5.0, lenient=lenient))
+def test_a_vehicle_without_inertia_stops_on_the_clipped_target():
+    result = fly_offline(adversarial(40), _config(4.0), SimVehicleConfig(max_speed_m_s=5.0, lenient=True))
     assert result.worst_margin_m > FENCE.margin_m - 0.05
-
 
 
 class GreyRenderer:

@@ -354,6 +354,14 @@ def test_one_sided_signing_error_names_signing(make_sim, tmp_path):
         env.close()
 
 
+def test_keyed_env_to_an_unsigned_vehicle_names_signing(make_sim, tmp_path):
+    sim = make_sim()  # signs nothing
+    with pytest.raises(TimeoutError, match="failed this link's MAVLink 2 signing check.*give the vehicle this "
+                                           "signing key"):
+        _env(sim, tmp_path, signing_key="correct horse battery staple", connect_timeout_s=1.5)
+    assert not sim.snapshot()["armed"]
+
+
 def test_offboard_refusal_quotes_the_vehicle_and_the_bounded_retry_recovers(make_sim, tmp_path):
     sim = make_sim()
     env = _env(sim, tmp_path, offboard_prestream_s=0.0, offboard_retries=0)  # asks at once, once

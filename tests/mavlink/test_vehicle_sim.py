@@ -112,9 +112,10 @@ def test_offboard_flight_and_loss_failsafe(make_sim, make_link):
     assert abs(link.state.yaw - 0.5) < 0.05
     link.stop_streaming()
     t0 = time.monotonic()
-    link.wait_for(lambda s: s.mode == "HOLD", 3.0, "offboard-loss failsafe")
-    assert time.monotonic() - t0 >= 0.8  # not before COM_OF_LOSS_T = 1 s
+    link.wait_for(lambda s: sim.snapshot()["mode"] == "HOLD", 3.0, "offboard-loss failsafe")
+    assert 0.8 <= time.monotonic() - t0 < 1.3  # COM_OF_LOSS_T = 1 s after the last setpoint, not later
     assert ("HOLD", "offboard_loss") in sim.stats.mode_history
+    link.wait_for(lambda s: s.mode == "HOLD", 1.5, "the next 1 Hz HEARTBEAT showing Hold")
     assert any("offboard lost" in t for _, _, t in link.statustexts)
 
 
