@@ -8,19 +8,23 @@ below names the page it follows:
 * OFFBOARD entry (PX4): refused with ``MAV_RESULT_TEMPORARILY_REJECTED`` and the STATUSTEXT
   "Switching to Offboard is currently not available" until setpoints have streamed for more than
   ``offboard_min_stream_s`` (1 s) at more than ``offboard_min_rate_hz`` (2 Hz); arming in OFFBOARD
-  needs the same. PX4 User Guide, *Offboard Mode* ("PX4 enables offboard control only after receiving
-  the signal for more than a second"), docs.px4.io/main/en/flight_modes/offboard.html.
-* Offboard loss (PX4): no setpoint for ``offboard_loss_timeout_s`` (``COM_OF_LOSS_T``, default 1.0 s)
-  in OFFBOARD switches to ``offboard_loss_mode`` (Hold here; ``COM_OBL_RC_ACT`` picks it on a real
-  vehicle). PX4 parameter reference, ``COM_OF_LOSS_T`` and ``COM_OBL_RC_ACT``,
-  docs.px4.io/main/en/advanced_config/parameter_reference.html.
-* Takeoff (PX4): ``MAV_CMD_NAV_TAKEOFF`` param7 is an altitude AMSL (the home is ``home_amsl_m``
-  above sea level); below home + ``MIS_TAKEOFF_ALT`` (``mis_takeoff_alt_m``, default 2.5 m) it is
-  raised to that with the STATUSTEXT "Using minimum takeoff altitude" (PX4 up to v1.14; later releases
-  use ``MIS_TAKEOFF_ALT`` only for a NaN param7), NaN means home + ``MIS_TAKEOFF_ALT``; AUTO.TAKEOFF
-  climbs, then the vehicle holds (AUTO.LOITER). MAVLink message and command reference,
+  needs the same. PX4 User Guide v1.16, *Offboard Mode* ("PX4 requires that the external controller
+  provides a continuous 2Hz 'proof of life' signal ... PX4 enables offboard control only after
+  receiving the signal for more than a second"), docs.px4.io/v1.16/en/flight_modes/offboard.html
+  (the v1.18 page only says the stream "should be active before switching").
+* Offboard loss (PX4): no setpoint for ``offboard_loss_timeout_s`` (``COM_OF_LOSS_T``, default 1.0 s
+  in ``commander_params.c``) in OFFBOARD switches to ``offboard_loss_mode`` (Hold here;
+  ``COM_OBL_RC_ACT`` picks it on a real vehicle). PX4 parameter reference, ``COM_OF_LOSS_T`` and
+  ``COM_OBL_RC_ACT``, docs.px4.io/main/en/advanced_config/parameter_reference.html.
+* Takeoff (PX4): ``MAV_CMD_NAV_TAKEOFF`` param7 is an altitude AMSL (PX4's navigator takes it so; the home
+  is ``home_amsl_m`` above sea level); below home + ``MIS_TAKEOFF_ALT``
+  (``mis_takeoff_alt_m``, default 2.5 m, "the minimum altitude the system will take off to") it is
+  raised to that with the STATUSTEXT "Using minimum takeoff altitude", as older PX4 releases do
+  (today's ``src/modules/navigator/takeoff.cpp`` flies a finite param7 as given and uses
+  ``MIS_TAKEOFF_ALT`` only for a NaN one, never descending); NaN means home + ``MIS_TAKEOFF_ALT``;
+  AUTO.TAKEOFF climbs, then the vehicle holds (AUTO.LOITER). MAVLink command reference,
   ``MAV_CMD_NAV_TAKEOFF``, mavlink.io/en/messages/common.html#MAV_CMD_NAV_TAKEOFF; PX4 parameter
-  reference, ``MIS_TAKEOFF_ALT``.
+  reference, ``MIS_TAKEOFF_ALT``; PX4 *Takeoff Mode* (docs.px4.io/v1.16/en/flight_modes_mc/takeoff.html).
 * ArduPilot (ArduCopter): GUIDED needs no setpoint stream and holds the last target when the stream
   stops; takeoff only from GUIDED, armed, with param7 relative to home; it stays in GUIDED. ArduPilot
   Copter docs, *Guided Mode* (ardupilot.org/copter/docs/ac2_guidedmode.html) and *Copter Commands in
