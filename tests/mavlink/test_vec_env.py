@@ -300,9 +300,14 @@ def test_first_reset_succeeds_first_try_after_the_takeoff_finished(make_sim, mak
         assert len(takeoffs) == 1 and takeoffs[0].param7 == pytest.approx(asked)
         setpoints = tap.sent("SET_POSITION_TARGET_LOCAL_NED")
         assert setpoints[0][1].z < -3.7  # the first setpoint went out at the takeoff altitude, not mid-climb
+        modes = [(t, m) for t, m in tap.sent("COMMAND_LONG") if m.command == mavlink.MAV_CMD_DO_SET_MODE]
+        # one request per mode and no re-send: OFFBOARD accepted on the first try (ArduPilot: GUIDED
+        # before the takeoff, then once more as the stream starts, already in GUIDED)
+        assert [m.confirmation for _, m in modes] == [0] * (1 if flavour == "px4" else 2)
+        assert "Switching to Offboard is currently not available" not in " ".join(
+            text for _, _, text in env.vehicles[0].link.statustexts)
         if flavour == "px4":
-            offboard = [t for t, m in tap.sent("COMMAND_LONG") if m.command == mavlink.MAV_CMD_DO_SET_MODE]
-            assert offboard[0] - setpoints[0][0] > 1.0  # asked only after more than a second of stream
+            assert modes[0][0] - setpoints[0][0] > 1.0  # asked only after more than a second of stream
     finally:
         env.close()
 
