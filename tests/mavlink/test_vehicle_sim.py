@@ -1,6 +1,7 @@
 """The simulated vehicle's PX4 behaviour, driven through a raw pymavlink connection or a link."""
 
 import time
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -233,3 +234,26 @@ def test_offline_steps_show_inertia_overshoot():
         assert sim.mode == "OFFBOARD"
     finally:
         sim.stop()
+
+
+@pytest.mark.parametrize("lenient", [False, True])
+def test_sim_vehicle_cli_is_documented_by_default_and_lenient_on_request(free_port, make_link, lenient):
+    """``sb3-worldvln sim-vehicle`` in the foreground: by default OFFBOARD after half a second of stream is
+    refused as PX4 refuses it; ``--lenient`` accepts it (the older, forgiving vehicle)."""
+    import threading
+
+    from sb3_worldvln.cli import main
+
+    args = ["sim-vehicle", "--connect", f"udpin://127.0.0.1:{free_port}", "--duration", "4"]
+    runner = threading.Thread(target=main, args=(args + ["--lenient"] * lenient,), daemon=True)
+    runner.start()
+    try:
+        link = make_link(SimpleNamespace(port=free_port))
+        link.start_streaming()
+        time.sleep(0.5)
+        result = link.command(mavlink.MAV_CMD_DO_SET_MODE, modes.set_mode_params("px4", "OFFBOARD"))
+        expected = mavlink.MAV_RESULT_ACCEPTED if lenient else mavlink.MAV_RESULT_TEMPORARILY_REJECTED
+        assert result == expected
+    finally:
+        runner.join(timeout=6.0)
+    assert not runner.is_alive()
