@@ -348,6 +348,16 @@ def test_non_finite_actions_raise_and_put_nothing_new_on_the_wire(make_sim, make
         env.close()
 
 
+def test_finite_values_outside_the_box_are_clipped_not_refused():
+    from sb3_worldvln.envs.mavlink.vec_env import check_finite, plan_segment
+
+    config = MAVLinkEnvConfig(segment_len=4, log_dir=None)
+    big = np.tile([1e9, -1e9, 3.0, -2.0], (4, 1))
+    check_finite(big[None])  # finite: no error
+    np.testing.assert_array_equal(plan_segment(big, config)[0],
+                                  plan_segment(np.tile([1.0, -1.0, 1.0, -1.0], (4, 1)), config)[0])
+
+
 def test_one_sided_signing_error_names_signing(make_sim, tmp_path):
     sim = make_sim(signing_key="correct horse battery staple", require_signing=True)
     env = _env(sim, tmp_path)  # no key here
