@@ -300,9 +300,14 @@ def test_first_reset_succeeds_first_try_after_the_takeoff_finished(make_sim, mak
         assert len(takeoffs) == 1 and takeoffs[0].param7 == pytest.approx(asked)
         setpoints = tap.sent("SET_POSITION_TARGET_LOCAL_NED")
         assert setpoints[0][1].z < -3.7  # the first setpoint went out at the takeoff altitude, not mid-climb
+        modes = [(t, m) for t, m in tap.sent("COMMAND_LONG") if m.command == mavlink.MAV_CMD_DO_SET_MODE]
+        # one request per mode and no re-send: OFFBOARD accepted on the first try (ArduPilot: GUIDED
+        # before the takeoff, then once more as the stream starts, already in GUIDED)
+        assert [m.confirmation for _, m in modes] == [0] * (1 if flavour == "px4" else 2)
+        assert "Switching to Offboard is currently not available" not in " ".join(
+            text for _, _, text in env.vehicles[0].link.statustexts)
         if flavour == "px4":
-            offboard = [t for t, m in tap.sent("COMMAND_LONG") if m.command == mavlink.MAV_CMD_DO_SET_MODE]
-            assert offboard[0] - setpoints[0][0] > 1.0  # asked only after more than a second of stream
+            assert modes[0][0] - setpoints[0][0] > 1.0  # asked only after more than a second of stream
     finally:
         env.close()
 
@@ -343,6 +348,16 @@ def test_non_finite_actions_raise_and_put_nothing_new_on_the_wire(make_sim, make
         env.close()
 
 
+def test_finite_values_outside_the_box_are_clipped_not_refused():
+    from sb3_worldvln.envs.mavlink.vec_env import check_finite, plan_segment
+
+    config = MAVLinkEnvConfig(segment_len=4, log_dir=None)
+    big = np.tile([1e9, -1e9, 3.0, -2.0], (4, 1))
+    check_finite(big[None])  # finite: no error
+    np.testing.assert_array_equal(plan_segment(big, config)[0],
+                                  plan_segment(np.tile([1.0, -1.0, 1.0, -1.0], (4, 1)), config)[0])
+
+
 def test_one_sided_signing_error_names_signing(make_sim, tmp_path):
     sim = make_sim(signing_key="correct horse battery staple", require_signing=True)
     env = _env(sim, tmp_path)  # no key here
@@ -352,6 +367,14 @@ def test_one_sided_signing_error_names_signing(make_sim, tmp_path):
         assert not sim.snapshot()["armed"]
     finally:
         env.close()
+
+
+def test_keyed_env_to_an_unsigned_vehicle_names_signing(make_sim, tmp_path):
+    sim = make_sim()  # signs nothing
+    with pytest.raises(TimeoutError, match="failed this link's MAVLink 2 signing check.*give the vehicle this "
+                                           "signing key"):
+        _env(sim, tmp_path, signing_key="correct horse battery staple", connect_timeout_s=1.5)
+    assert not sim.snapshot()["armed"]
 
 
 def test_offboard_refusal_quotes_the_vehicle_and_the_bounded_retry_recovers(make_sim, tmp_path):
