@@ -151,7 +151,8 @@ class MiniLMEncoder(nn.Module):
             width = int(lengths[picks].max())
             computed = self.encode(ids[picks, :width])
             for k, out, n in zip(missing, computed, lengths[picks]):
-                self._cache[k] = out[:n]
+                # A copy, not a view: a view would keep the whole padded batch alive.
+                self._cache[k] = out[:n].clone()
         out = torch.zeros(*ids.shape, MINILM_WIDTH, device=ids.device)
         for i, (k, n) in enumerate(zip(keys, lengths)):
             self._cache.move_to_end(k)
