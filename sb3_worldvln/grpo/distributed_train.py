@@ -32,6 +32,7 @@ from stable_baselines3.common.type_aliases import MaybeCallback
 
 from sb3_worldvln import pretrained
 from sb3_worldvln.distributed import DistContext, init_distributed, main_process_only
+from sb3_worldvln.envs.spaces import interface_fields
 
 ALGOS = ("grpo", "ppo")
 
@@ -43,7 +44,9 @@ class DistributedTrainConfig:
     :param algo: ``"grpo"`` or ``"ppo"``.
     :param env_id: a registered env id (``worldvln/UAVFlow-v0``, ``worldvln/IndoorUAV-v0`` ...).
     :param env_kwargs: extra env constructor arguments (``height``, ``width``, ``max_segments`` ...).
-    :param preset: WorldVLN model preset (``tiny``, ``small``, ``base``).
+    :param preset: WorldVLN model preset (``tiny``, ``small``, ``base``) of a policy started at random; with
+        ``init`` the policy is built as the starting zip's (its config and its env's frame size, K and
+        instruction ids, which ``env_kwargs`` may still override).
     :param n_envs: sub-envs per rank (GRPO: a multiple of ``group_size``).
     :param ray_actors: run each rank's sub-envs in this many Ray actors (``make_vec_env(...,
         vec_env_cls="ray")``, ``n_envs / ray_actors`` sub-envs each, whole GRPO groups); 0: in-process.
@@ -110,6 +113,21 @@ class DistributedTrainConfig:
         return cls(**{**data, **{k: v for k, v in overrides.items() if v is not None}})
 
 
+def init_architecture(path: str) -> tuple[dict[str, Any], dict[str, Any]]:
+    """The policy kwargs a starting zip was built with (its spelled-out model config) and the drone env
+    fields its spaces imply (frame size, K, context, instruction ids; none for another env's spaces),
+    so that ``init`` is loaded into the architecture it was trained as, not into ``preset``'s.
+    """
+    from stable_baselines3.common.save_util import load_from_zip_file
+
+    data, _, _ = load_from_zip_file(path, load_data=True, device="cpu")
+    try:
+        implied = interface_fields(data["observation_space"], data["action_space"])
+    except ValueError:  # not the drone spaces (a highway model): the env is the user's to configure
+        implied = {}
+    return dict(data.get("policy_kwargs") or {}), implied
+
+
 def build_model(config: DistributedTrainConfig, ctx: DistContext) -> OnPolicyAlgorithm:
     """This rank's envs and algorithm (the process group must be joined first: seeds follow the rank)."""
     from sb3_worldvln.data_parallel import DataParallelPPO
@@ -117,16 +135,20 @@ def build_model(config: DistributedTrainConfig, ctx: DistContext) -> OnPolicyAlg
     from sb3_worldvln.grpo.grpo import GRPO
     from sb3_worldvln.policy import WorldVLNPolicy
 
+    policy_kwargs, env_kwargs = {"preset": config.preset}, dict(config.env_kwargs)
+    if config.init:
+        policy_kwargs, implied = init_architecture(pretrained.resolve(config.init, "init"))
+        env_kwargs = {**implied, **env_kwargs}
     ray = {}
     if config.ray_actors:  # GRPO's groups stay whole inside one actor
         ray = dict(vec_env_cls="ray", n_actors=config.ray_actors,
                    ray_kwargs={"group_size": config.group_size} if config.algo == "grpo" else {})
-    env = make_vec_env(config.env_id, n_envs=config.n_envs, env_kwargs=config.env_kwargs, **ray)
+    env = make_vec_env(config.env_id, n_envs=config.n_envs, env_kwargs=env_kwargs, **ray)
     tensorboard_log = str(pathlib.Path(config.save_path) / "tensorboard") if config.tensorboard else None
     common = dict(
         n_steps=config.n_steps, batch_size=config.batch_size, n_epochs=config.n_epochs,
         learning_rate=config.learning_rate, seed=config.seed, device=ctx.device, tensorboard_log=tensorboard_log,
-        policy_kwargs={"preset": config.preset}, verbose=1 if ctx.is_main else 0,
+        policy_kwargs=policy_kwargs, verbose=1 if ctx.is_main else 0,
     )
     common.update(config.algo_kwargs)
     if config.algo == "grpo":

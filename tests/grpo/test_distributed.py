@@ -252,3 +252,26 @@ def test_placement_from_torchrun_variables(monkeypatch):
     monkeypatch.setenv("RANK", "0")
     ctx = init_distributed("cpu")  # world size 1: no process group, every helper a no-op
     assert (ctx.rank, ctx.world_size, ctx.is_main, ctx.active) == (0, 1, True, False)
+
+
+def test_init_builds_the_starting_zips_architecture_and_env(tmp_path):
+    """A starting zip trained as another architecture than ``preset`` (here latent_dim 8 at 32x32, K 4)
+    is loaded into its own architecture and env, with no env_kwargs: the run's first policy is its policy."""
+    from sb3_worldvln.distributed import DistContext
+    from sb3_worldvln.envs.vec_env import AerialVLNVecEnv
+    from sb3_worldvln.grpo import GRPO
+    from sb3_worldvln.grpo.distributed_train import build_model, callbacks_of
+
+    start = GRPO("WorldVLNPolicy", AerialVLNVecEnv(4, **ENV), n_steps=2, batch_size=4, n_epochs=1, seed=1,
+                 policy_kwargs={"preset": "tiny", "latent_dim": 8})
+    start.save(tmp_path / "start.zip")
+    config = DistributedTrainConfig(**{**TINY, **CONFIGS["grpo"], "env_kwargs": {"max_segments": 2}},
+                                    init=str(tmp_path / "start.zip"))
+    assert config.preset == "tiny" and "height" not in config.env_kwargs
+    model = build_model(config, DistContext())
+    assert model.policy.config.latent_dim == 8 and model.observation_space == start.observation_space
+    (init,) = [c for c in callbacks_of(config, DistContext()) if c.__class__.__name__ == "InitFromCheckpoint"]
+    init.init_callback(model)
+    init.on_training_start(locals(), globals())
+    for ours, theirs in zip(model.policy.state_dict().values(), start.policy.state_dict().values(), strict=True):
+        assert th.equal(ours, theirs)
