@@ -191,6 +191,9 @@ def train(config: DistributedTrainConfig, callback: MaybeCallback = None) -> OnP
     _write_config(config, ctx)
     model = build_model(config, ctx)
     extra = [] if callback is None else callback if isinstance(callback, list) else [callback]
-    model.learn(config.timesteps, callback=[*callbacks_of(config, ctx), *extra], tb_log_name=config.algo.upper())
-    model.save(pathlib.Path(config.save_path) / "model")  # rank 0 only
+    try:
+        model.learn(config.timesteps, callback=[*callbacks_of(config, ctx), *extra], tb_log_name=config.algo.upper())
+        model.save(pathlib.Path(config.save_path) / "model")  # rank 0 only
+    finally:
+        model.get_env().close()  # Ray actors and subprocess workers end with the run, not the interpreter
     return model

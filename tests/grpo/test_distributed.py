@@ -275,3 +275,37 @@ def test_init_builds_the_starting_zips_architecture_and_env(tmp_path):
     init.on_training_start(locals(), globals())
     for ours, theirs in zip(model.policy.state_dict().values(), start.policy.state_dict().values(), strict=True):
         assert th.equal(ours, theirs)
+
+
+class _CloseCounter(BaseCallback):
+    """Counts calls of the run's VecEnv ``close`` (wrapped when training starts)."""
+
+    def __init__(self, fail: bool = False) -> None:
+        super().__init__()
+        self.closed, self.fail = 0, fail
+
+    def _on_training_start(self) -> None:
+        env = self.model.get_env()
+        close = env.close
+
+        def counted() -> None:
+            self.closed += 1
+            close()
+
+        env.close = counted
+
+    def _on_step(self) -> bool:
+        if self.fail:
+            raise RuntimeError("planted failure")
+        return True
+
+
+def test_train_closes_its_env_at_the_end_and_on_a_failure(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    done = _CloseCounter()
+    train(_config("grpo"), done)
+    assert done.closed == 1
+    failed = _CloseCounter(fail=True)
+    with pytest.raises(RuntimeError, match="planted failure"):
+        train(_config("grpo", save_path="failed"), failed)
+    assert failed.closed == 1
