@@ -6,12 +6,14 @@ import os
 import zipfile
 from typing import Any
 
+from sb3_worldvln import pretrained
 from sb3_worldvln.envs.spaces import interface_fields
 from sb3_worldvln.errors import UsageError
 
 
 def load_model(path: str, device: str = "cpu"):
-    """Load an SB3 zip saved by GRPO or PPO (a stage-1 SFT checkpoint is a PPO zip).
+    """Load an SB3 zip saved by GRPO or PPO (a stage-1 SFT checkpoint is a PPO zip), or ``pretrained:NAME``
+    (a model shipped with the package, :func:`sb3_worldvln.pretrained.resolve`).
 
     GRPO zips hold a ``ref_policy`` and are tried with ``GRPO.load`` first; everything else with
     ``PPO.load`` first.
@@ -23,6 +25,7 @@ def load_model(path: str, device: str = "cpu"):
 
     from sb3_worldvln.grpo import GRPO
 
+    path = pretrained.resolve(path)
     if not os.path.isfile(path):
         raise UsageError(f"--model {path!r}: no such file (or a baseline: oracle, hover, random)")
     if not zipfile.is_zipfile(path):

@@ -47,7 +47,6 @@ import numpy as np
 
 from sb3_worldvln import episodes as loop
 from sb3_worldvln import evaluation as ev
-from sb3_worldvln import pretrained
 from sb3_worldvln.checkpoints import load_model, model_env_config
 from sb3_worldvln.distributions import DETERMINISTIC_MODES
 from sb3_worldvln.envs import AERIAL_VLN_IDS, HIGHWAY_IDS
@@ -111,7 +110,7 @@ def run(args: argparse.Namespace) -> int:
         from sb3_worldvln.devices import resolve_device  # here: it imports torch, which a baseline never needs
 
         device = str(resolve_device(args.device))
-        model = None if args.model in ev.BASELINES else load_model(pretrained.resolve(args.model), device)
+        model = None if args.model in ev.BASELINES else load_model(args.model, device)
         env_config = _env_config(args, model)
         if args.deterministic_mode is not None:
             _set_deterministic_mode(model, args.deterministic_mode)

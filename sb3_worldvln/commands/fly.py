@@ -67,11 +67,10 @@ def _load(args: argparse.Namespace) -> tuple[object | None, dict[str, int]]:
         return None, {}
     import torch
 
-    from sb3_worldvln import pretrained
     from sb3_worldvln.checkpoints import load_model, model_env_config
 
     torch.set_num_threads(args.threads)
-    model = load_model(pretrained.resolve(args.model), device="cpu")
+    model = load_model(args.model, device="cpu")
     try:
         return model, model_env_config(model)
     except ValueError as e:
