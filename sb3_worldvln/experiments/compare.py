@@ -235,8 +235,9 @@ class Comparison:
         self.eval_seconds += time.perf_counter() - start  # kept out of the methods' wall time
         return summary
 
-    def _stage1(self, variant: str, seed: int) -> tuple[str, float]:
-        """Path of the stage-1 zip of ``variant`` for ``seed`` (trained if missing) and its train seconds."""
+    def _stage1(self, variant: str, seed: int) -> tuple[str, float, int]:
+        """Path of the stage-1 zip of ``variant`` for ``seed`` (trained if missing), its train seconds and
+        its main-phase steps (what the clock bought: a loaded machine buys fewer)."""
         from sb3_worldvln.sft import DemoData, SFTConfig, Trainer
 
         run_dir = os.path.join(self.out, "runs", f"stage1_{variant}", f"seed{seed}")
@@ -249,7 +250,7 @@ class Comparison:
             Trainer(DemoData(self.demo_dir), run_dir, sft, progress=self.progress).run(resume=True)
         with open(info_path) as f:
             phases = json.load(f)["phases"]
-        return zip_path, sum(p["seconds"] for p in phases.values())
+        return zip_path, sum(p["seconds"] for p in phases.values()), int(phases["main"]["steps"])
 
     def _policy_kwargs(self, variant: str) -> dict:
         return {"preset": self.config.preset, **self.config.model_overrides, **STAGE1[variant]}
@@ -323,7 +324,8 @@ class Comparison:
         os.makedirs(run_dir, exist_ok=True)
         config, method = self.config, METHODS_BY_NAME[name]
         # Stage 1 is shared by the methods of a variant; its training time is added to each of them.
-        init, stage1_seconds = self._stage1(method.stage1, seed) if method.world_model else (None, 0.0)
+        init, stage1_seconds, stage1_steps = (self._stage1(method.stage1, seed) if method.world_model
+                                              else (None, 0.0, 0))
         torch.manual_seed(seed)
         start, self.eval_seconds = time.perf_counter(), 0.0
         offset, timesteps = method.segments(demo_segments, config.rl_timesteps)
@@ -342,7 +344,7 @@ class Comparison:
         atomic_save_model(model, os.path.join(run_dir, "model.zip"))
         wall = time.perf_counter() - start - self.eval_seconds + stage1_seconds
         result = {"method": name, "seed": seed, "env_segments": int(env_segments), "curve": curve,
-                  "wall_s": wall, **final}
+                  "wall_s": wall, "stage1_main_steps": stage1_steps, **final}
         atomic_write_text(result_path, json.dumps(result, indent=1))
         self._log(f"{name}, seed {seed}: {config.eval_split} SR {final['sr']:.1f}%")
         return result

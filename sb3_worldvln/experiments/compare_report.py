@@ -2,9 +2,9 @@
 
 Pure functions of the per-run results (:meth:`sb3_worldvln.experiments.compare.Comparison.run_method` writes
 one dict per method and seed: ``method``, ``seed``, ``sr``, ``ne``, ``ndtw``, ``wall_s``,
-``env_segments``, ``curve``, ``classes``) and of the report dict ``results.json`` holds; the method
-labels come from the caller (:data:`sb3_worldvln.experiments.compare.LABELS`), so this module knows no method
-but the pairs its claims name.
+``env_segments``, ``stage1_main_steps``, ``curve``, ``classes``) and of the report dict ``results.json``
+holds; the method labels come from the caller (:data:`sb3_worldvln.experiments.compare.LABELS`), so this
+module knows no method but the pairs its claims name.
 """
 
 from __future__ import annotations
@@ -23,12 +23,15 @@ CLAIMS = (("WAM beats direct mapping (SFT + GRPO)", "sft_grpo", "direct_grpo"),
 
 
 def summarise(results: list[dict]) -> dict:
-    """Per method: mean and standard deviation over seeds of SR, NE, nDTW and wall time, per-class SR,
-    and SR per seed (what :func:`claims` pairs)."""
+    """Per method: mean and standard deviation over seeds of SR, NE, nDTW and wall time, the mean of its
+    stage-1 main steps (0 without stage 1; results written before it was recorded count 0), per-class
+    SR, and SR per seed (what :func:`claims` pairs)."""
     summary = {}
     for method, runs in _by_method(results).items():
         entry: dict[str, Any] = {"seeds": len(runs), "env_segments": runs[0]["env_segments"],
-                                 "sr_by_seed": {int(r["seed"]): float(r["sr"]) for r in runs}}
+                                 "sr_by_seed": {int(r["seed"]): float(r["sr"]) for r in runs},
+                                 "stage1_main_steps": round(float(np.mean([r.get("stage1_main_steps", 0)
+                                                                           for r in runs])))}
         for key in ("sr", "ne", "ndtw", "wall_s"):
             values = np.array([r[key] for r in runs], float)
             entry[key] = float(values.mean())
@@ -58,16 +61,16 @@ def format_report(report: dict, labels: Mapping[str, str]) -> str:
         f"{config.get('instructions', 'fixed')}, evaluated on {config.get('eval_instructions', 'fixed')}. "
         "Mean +- std over seeds.",
         "",
-        "| method | SR % | NE m | nDTW | env segments | wall time s |",
-        "|---|---|---|---|---|---|",
+        "| method | SR % | NE m | nDTW | env segments | stage-1 main steps | wall time s |",
+        "|---|---|---|---|---|---|---|",
     ]
     methods = [m for m in config["methods"] if m in summary]
     for method in methods:
         s = summary[method]
         lines.append(f"| {labels[method]} | {s['sr']:.1f} +- {s['sr_std']:.1f} | {s['ne']:.2f} +- {s['ne_std']:.2f} "
-                     f"| {s['ndtw']:.3f} | {s['env_segments']} | {s['wall_s']:.0f} |")
+                     f"| {s['ndtw']:.3f} | {s['env_segments']} | {s['stage1_main_steps'] or '-'} | {s['wall_s']:.0f} |")
     for b in report["baselines"]:
-        lines.append(f"| {b['policy']} (baseline) | {b['sr']:.1f} | {b['ne']:.2f} | {b['ndtw']:.3f} | - | - |")
+        lines.append(f"| {b['policy']} (baseline) | {b['sr']:.1f} | {b['ne']:.2f} | {b['ndtw']:.3f} | - | - | - |")
     classes = sorted({c for s in summary.values() for c in s["classes"]})
     lines += ["", "SR % per class (mean over seeds):", "",
               "| method | " + " | ".join(classes) + " |", "|---" * (len(classes) + 1) + "|"]

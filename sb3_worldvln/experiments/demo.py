@@ -34,9 +34,13 @@ from sb3_worldvln.io import atomic_write_png, atomic_write_text
 SUITES = ("uavflow", "indoor")
 LANGUAGE_STYLES = ("open", "heldout")
 DEMO_METHODS = ("sft", "sft_grpo", "ppo_mlp")
+# Stage 1's main phase trains at least this many steps even past its 4 minutes: an idle 2-core machine
+# fits about 2,900 into them, and a busy one would otherwise report a barely trained model as the result.
+MIN_MAIN_STEPS = 2000
 MODES = {
-    # About 6 minutes on a 2-core CPU, peak memory about 1 GB.
+    # About 6 minutes on an idle 2-core CPU, peak memory about 1 GB.
     "default": CompareConfig(methods=DEMO_METHODS, seeds=(0,), demo_episodes=1000, sft_minutes=4.0,
+                             sft_overrides={"min_main_steps": MIN_MAIN_STEPS},
                              rl_timesteps=3072, eval_episodes=100, curve_points=3, curve_episodes=40),
     # The comparison behind docs/comparison.md's figures.
     "full": CompareConfig(methods=METHODS, seeds=(0, 1, 2)),
@@ -69,9 +73,24 @@ def run(args: argparse.Namespace) -> int:
     _write_pictures(args.out)
     print("\n" + format_report(report, LABELS))
     print("\n" + format_language(report, language_rows(args.out, config)))
+    note = floor_note(report, config)
+    if note:
+        print("\n" + note)
     print(f"\nwrote {args.out}/model.zip, report.md, results.json, curves.png, frames.png, trajectories.png "
           f"in {time.perf_counter() - start:.0f} s")
     return 0
+
+
+def floor_note(report: dict, config: CompareConfig) -> str | None:
+    """The line that says stage 1's clock ran out before its floor of main steps (a busy or slow
+    machine: the floor, not the minutes, decided how much it trained), or None."""
+    floor = config.sft_overrides.get("min_main_steps")
+    steps = report["summary"]["sft"]["stage1_main_steps"]
+    if not floor or steps > floor:
+        return None
+    return (f"note: stage 1 trained only its floor of {floor} main steps, past its {config.sft_minutes:g}-minute "
+            "budget (an idle 2-core machine trains about 2,900): this machine was busy or slow, so expect a "
+            "lower SR than the README's table")
 
 
 def language_rows(out: str, config: CompareConfig) -> dict[str, dict[str, float]]:

@@ -11,7 +11,8 @@ LABELS = {"sft": "Stage one", "ppo_mlp": "From scratch"}
 def _result(method, seed, sr, ne=5.0, classes=None, curve=None):
     classes = classes or {"shift": {"n": 2, "sr": sr}}
     return {"method": method, "seed": seed, "sr": sr, "ne": ne, "ndtw": 0.5, "wall_s": 10.0 * (seed + 1),
-            "env_segments": 100, "curve": curve or [[0, 0.0], [100, sr]], "classes": classes}
+            "env_segments": 100, "stage1_main_steps": 0 if method == "ppo_mlp" else 1000 + 2 * seed,
+            "curve": curve or [[0, 0.0], [100, sr]], "classes": classes}
 
 
 def _config(**changes):
@@ -25,6 +26,7 @@ def test_summary_is_mean_and_std_over_seeds():
     summary = summarise([_result("sft", 0, 10.0), _result("sft", 1, 30.0), _result("ppo_mlp", 0, 5.0)])
     assert summary["sft"]["sr"] == 20.0 and summary["sft"]["sr_std"] == 10.0  # population std of 10, 30
     assert summary["sft"]["seeds"] == 2 and summary["sft"]["wall_s"] == 15.0
+    assert summary["sft"]["stage1_main_steps"] == 1001 and summary["ppo_mlp"]["stage1_main_steps"] == 0
     assert summary["sft"]["classes"] == {"shift": 20.0} and summary["sft"]["sr_by_seed"] == {0: 10.0, 1: 30.0}
     assert summary["ppo_mlp"]["sr_std"] == 0.0
 
@@ -58,10 +60,10 @@ def test_report_lists_methods_baselines_budget_and_classes_in_the_configs_order(
                                "stage 1 0.5 min per variant; preset `tiny`, 32x32 frames; seeds [0, 1]; "
                                "instructions: trained on fixed, evaluated on heldout.")
     rows = [line for line in lines if line.startswith("| Stage one |") or line.startswith("| From scratch |")]
-    assert rows == ["| Stage one | 20.0 +- 10.0 | 5.00 +- 0.00 | 0.500 | 100 | 15 |",
-                    "| From scratch | 6.0 +- 1.0 | 5.00 +- 0.00 | 0.500 | 100 | 15 |",
+    assert rows == ["| Stage one | 20.0 +- 10.0 | 5.00 +- 0.00 | 0.500 | 100 | 1001 | 15 |",
+                    "| From scratch | 6.0 +- 1.0 | 5.00 +- 0.00 | 0.500 | 100 | - | 15 |",
                     "| Stage one | 20 | nan |", "| From scratch | nan | 25 |"]  # classes: shift, turn
-    assert "| hover (baseline) | 0.0 | 9.00 | 0.100 | - | - |" in lines and "| method | shift | turn |" in lines
+    assert "| hover (baseline) | 0.0 | 9.00 | 0.100 | - | - | - |" in lines and "| method | shift | turn |" in lines
     assert "Paper claims on this benchmark (SR gap paired by seed):" in lines  # no pair of these two: no claim
     # A method of the config without results is left out; one the config does not list is never shown.
     report["config"] = _config(methods=["ppo_mlp", "sft_grpo"])
