@@ -436,7 +436,8 @@ def model_override(item: str) -> tuple[str, object]:
         return name, ast.literal_eval(value)
     except (ValueError, SyntaxError):
         raise argparse.ArgumentTypeError(f"model override {item!r}: {value!r} is not a Python literal "
-                                         "(quote strings: codebook='per_scale')") from None
+                                         "(quote strings: codebook='per_scale'; booleans are True and False)"
+                                         ) from None
 
 
 def _default_scales(side: int) -> tuple[int, ...]:

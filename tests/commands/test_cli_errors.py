@@ -90,6 +90,8 @@ def test_bench_env_rejects_a_zero_env_count(capsys):
 def test_sft_refuses_a_bad_model_override_in_one_line(tmp_path, capsys):
     line = _error_line(["sft", "--out", str(tmp_path / "run"), "--model", "dead_code_threshold=2"], capsys)
     assert "--model: dead_code_threshold=2" in line and not (tmp_path / "run").exists()
+    line = _error_line(["sft", "--out", str(tmp_path / "run"), "--model", "direct_mapping=true"], capsys)
+    assert "'true' is not a Python literal" in line and "booleans are True and False" in line
 
 
 def test_only_usage_errors_are_caught_a_bug_keeps_its_traceback(monkeypatch, capsys):
