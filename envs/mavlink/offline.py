@@ -1,9 +1,9 @@
 """Fly segments in simulated time: the env's planning, the link's setpoint ramp and guard, and the
 simulated vehicle's physics, stepped without sockets so thousands of segments take seconds.
 
-It mirrors :meth:`MAVLinkVecEnv.step` for one vehicle (plan and clamp the segment, chain it from the
-commanded goal, guard each waypoint, stream the ramped and guarded setpoint at ``setpoint_hz``, move on
-when a waypoint is reached or timed out) so the geofence's worst margin under inertia can be measured
+It flies :meth:`MAVLinkVecEnv.step`'s rules for one vehicle (the env's ``plan_segment``, the chained and
+guarded waypoints, ``waypoint_timeout`` and ``waypoint_reached``; the link's ramped and guarded setpoint
+streamed at ``setpoint_hz``) so the geofence's worst margin under inertia can be measured
 over many adversarial segments; the closed-loop tests over real sockets check that the env does the
 same.
 """
@@ -19,7 +19,7 @@ import numpy as np
 from sb3_worldvln.envs.mavlink.geometry import chain_waypoints, enu_to_ned, ned_to_enu
 from sb3_worldvln.envs.mavlink.link import SetpointRamp
 from sb3_worldvln.envs.mavlink.safety import TargetGuard
-from sb3_worldvln.envs.mavlink.vec_env import MAVLinkEnvConfig, plan_segment
+from sb3_worldvln.envs.mavlink.vec_env import MAVLinkEnvConfig, plan_segment, waypoint_reached, waypoint_timeout
 from sb3_worldvln.envs.mavlink.vehicle_sim import SimVehicle, SimVehicleConfig
 
 
@@ -63,10 +63,7 @@ def fly_offline(actions: Iterable[np.ndarray], config: MAVLinkEnvConfig, vehicle
                 guarded = guard(enu_to_ned(target))
                 if guarded is None:
                     continue
-                timeout = (np.linalg.norm(guarded[:3] - goal_ned[:3]) / s.max_speed_m_s
-                           + abs(math.remainder(guarded[3] - goal_ned[3], 2 * math.pi))
-                           / math.radians(s.max_yaw_rate_deg_s) + c.waypoint_timeout_s)
-                goal_ned, deadline = guarded, t + timeout
+                goal_ned, deadline = guarded, t + waypoint_timeout(goal_ned, guarded, c)
                 while t < deadline:
                     if tick % every == 0:
                         sp = guard(ramp.step(goal_ned, dt * every))
@@ -74,9 +71,7 @@ def fly_offline(actions: Iterable[np.ndarray], config: MAVLinkEnvConfig, vehicle
                     sim.step_offline(dt, t, setpoint=sent if tick % every == 0 else None)
                     t, tick = t + dt, tick + 1
                     worst = min(worst, s.geofence.margin(sim.position))
-                    err = math.dist(sim.position, goal_ned[:3])
-                    if err < c.waypoint_tolerance_m and abs(math.remainder(sim.yaw - goal_ned[3], 2 * math.pi)) \
-                            < math.radians(c.waypoint_tolerance_deg):
+                    if waypoint_reached(np.array([*sim.position, sim.yaw]), goal_ned, c):
                         break
         return OfflineResult(worst_margin_m=float(worst), segments=n, simulated_s=t, clipped=guard.clipped)
     finally:

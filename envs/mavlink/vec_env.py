@@ -161,6 +161,23 @@ def plan_segment(action: np.ndarray, config: MAVLinkEnvConfig) -> tuple[np.ndarr
     return deltas, clamps, stop
 
 
+def waypoint_timeout(previous: np.ndarray, goal: np.ndarray, config: MAVLinkEnvConfig) -> float:
+    """Seconds a vehicle may take from the waypoint ``previous`` to ``goal`` (both ``(x, y, z, yaw)`` in
+    one frame, metres and radians) before the env moves on: the nominal flight time at the speed and yaw
+    rate limits plus ``waypoint_timeout_s``."""
+    s = config.safety
+    return (float(np.linalg.norm(goal[:3] - previous[:3])) / s.max_speed_m_s
+            + abs(math.remainder(goal[3] - previous[3], 2 * math.pi)) / math.radians(s.max_yaw_rate_deg_s)
+            + config.waypoint_timeout_s)
+
+
+def waypoint_reached(pose: np.ndarray, goal: np.ndarray, config: MAVLinkEnvConfig) -> bool:
+    """Whether ``pose`` is within the waypoint tolerances of ``goal`` (both ``(x, y, z, yaw)`` in one
+    frame, metres and radians)."""
+    return bool(np.linalg.norm(pose[:3] - goal[:3]) < config.waypoint_tolerance_m
+                and abs(math.remainder(pose[3] - goal[3], 2 * math.pi)) < math.radians(config.waypoint_tolerance_deg))
+
+
 class _Vehicle:
     """Everything about one vehicle: link, supervisor, camera, log and the episode's state."""
 
@@ -334,9 +351,7 @@ class MAVLinkVecEnv(VecEnv):
                 if ned is None:
                     continue
                 goal = ned_to_enu(ned)
-                timeout = (np.linalg.norm(goal[:3] - v.goal_enu[:3]) / c.safety.max_speed_m_s
-                           + abs(math.remainder(goal[3] - v.goal_enu[3], 2 * math.pi))
-                           / math.radians(c.safety.max_yaw_rate_deg_s) + c.waypoint_timeout_s)
+                timeout = waypoint_timeout(v.goal_enu, goal, c)
                 v.goal_enu = goal
                 v.link.set_goal(ned)
                 if v.log:
@@ -348,16 +363,12 @@ class MAVLinkVecEnv(VecEnv):
                     self._capture(v, k)
 
     def _wait_reached(self, waiting: list) -> None:
-        c = self.config
-        tol_yaw = math.radians(c.waypoint_tolerance_deg)
         while waiting:
             now = time.monotonic()
             still = []
             for v, deadline in waiting:
-                s = v.link.state
-                pose = ned_to_enu(s.pose_ned) if np.isfinite(s.pose_ned).all() else None
-                reached = pose is not None and np.linalg.norm(pose[:3] - v.goal_enu[:3]) < c.waypoint_tolerance_m \
-                    and abs(math.remainder(pose[3] - v.goal_enu[3], 2 * math.pi)) < tol_yaw
+                pose = v.pose_enu()
+                reached = pose is not None and waypoint_reached(pose, v.goal_enu, self.config)
                 if not (reached or v.supervisor.active or now > deadline):
                     still.append((v, deadline))
             waiting = still

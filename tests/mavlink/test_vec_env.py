@@ -358,6 +358,24 @@ def test_finite_values_outside_the_box_are_clipped_not_refused():
                                   plan_segment(np.tile([1.0, -1.0, 1.0, -1.0], (4, 1)), config)[0])
 
 
+def test_waypoint_timeout_and_reached_against_hand_computed_cases():
+    from sb3_worldvln.envs.mavlink.vec_env import waypoint_reached, waypoint_timeout
+
+    config = MAVLinkEnvConfig(log_dir=None, waypoint_timeout_s=3.0, waypoint_tolerance_m=0.3,
+                              waypoint_tolerance_deg=10.0,
+                              safety=SafetyConfig(max_speed_m_s=2.0, max_yaw_rate_deg_s=45.0))
+    start = np.array([0.0, 0.0, 0.0, 0.0])
+    # 3-4-0 m at 2 m/s = 2.5 s, 90 degrees at 45 deg/s = 2 s, plus the 3 s margin.
+    assert waypoint_timeout(start, np.array([3.0, 4.0, 0.0, np.pi / 2]), config) == pytest.approx(7.5)
+    # Yaw takes the short way round: 350 degrees is 10 degrees the other way.
+    assert waypoint_timeout(start, np.array([0.0, 0.0, 0.0, np.radians(350)]), config) == pytest.approx(3 + 10 / 45)
+    goal = np.array([1.0, 1.0, 1.0, np.radians(5)])
+    assert waypoint_reached(np.array([1.2, 1.0, 1.1, np.radians(-4)]), goal, config)  # 0.22 m, 9 degrees
+    assert not waypoint_reached(np.array([1.3, 1.0, 1.1, 0.0]), goal, config)  # 0.32 m off
+    assert not waypoint_reached(np.array([1.0, 1.0, 1.0, np.radians(-6)]), goal, config)  # 11 degrees off
+    assert waypoint_reached(np.array([1.0, 1.0, 1.0, np.radians(5) + 2 * np.pi]), goal, config)  # a full turn
+
+
 def test_one_sided_signing_error_names_signing(make_sim, tmp_path):
     sim = make_sim(signing_key="correct horse battery staple", require_signing=True)
     env = _env(sim, tmp_path)  # no key here
