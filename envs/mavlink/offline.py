@@ -71,7 +71,7 @@ def fly_offline(actions: Iterable[np.ndarray], config: MAVLinkEnvConfig, vehicle
                     sim.step_offline(dt, t, setpoint=sent if tick % every == 0 else None)
                     t, tick = t + dt, tick + 1
                     worst = min(worst, s.geofence.margin(sim.position))
-                    if waypoint_reached(np.array([*sim.position, sim.yaw]), goal_ned, c):
+                    if waypoint_reached(sim.position, sim.yaw, goal_ned, c):
                         break
         return OfflineResult(worst_margin_m=float(worst), segments=n, simulated_s=t, clipped=guard.clipped)
     finally:

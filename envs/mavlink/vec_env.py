@@ -171,11 +171,12 @@ def waypoint_timeout(previous: np.ndarray, goal: np.ndarray, config: MAVLinkEnvC
             + config.waypoint_timeout_s)
 
 
-def waypoint_reached(pose: np.ndarray, goal: np.ndarray, config: MAVLinkEnvConfig) -> bool:
-    """Whether ``pose`` is within the waypoint tolerances of ``goal`` (both ``(x, y, z, yaw)`` in one
-    frame, metres and radians)."""
-    return bool(np.linalg.norm(pose[:3] - goal[:3]) < config.waypoint_tolerance_m
-                and abs(math.remainder(pose[3] - goal[3], 2 * math.pi)) < math.radians(config.waypoint_tolerance_deg))
+def waypoint_reached(position: Sequence[float], yaw: float, goal: np.ndarray, config: MAVLinkEnvConfig) -> bool:
+    """Whether ``position`` (x, y, z, metres) and ``yaw`` (radians) are within the waypoint tolerances of
+    ``goal`` ``(x, y, z, yaw)``, all in one frame. Scalar maths, no array built: the offline flight calls
+    it on every physics tick."""
+    return (math.dist(position, goal[:3]) < config.waypoint_tolerance_m
+            and abs(math.remainder(yaw - goal[3], 2 * math.pi)) < math.radians(config.waypoint_tolerance_deg))
 
 
 class _Vehicle:
@@ -368,7 +369,7 @@ class MAVLinkVecEnv(VecEnv):
             still = []
             for v, deadline in waiting:
                 pose = v.pose_enu()
-                reached = pose is not None and waypoint_reached(pose, v.goal_enu, self.config)
+                reached = pose is not None and waypoint_reached(pose[:3], pose[3], v.goal_enu, self.config)
                 if not (reached or v.supervisor.active or now > deadline):
                     still.append((v, deadline))
             waiting = still

@@ -370,10 +370,10 @@ def test_waypoint_timeout_and_reached_against_hand_computed_cases():
     # Yaw takes the short way round: 350 degrees is 10 degrees the other way.
     assert waypoint_timeout(start, np.array([0.0, 0.0, 0.0, np.radians(350)]), config) == pytest.approx(3 + 10 / 45)
     goal = np.array([1.0, 1.0, 1.0, np.radians(5)])
-    assert waypoint_reached(np.array([1.2, 1.0, 1.1, np.radians(-4)]), goal, config)  # 0.22 m, 9 degrees
-    assert not waypoint_reached(np.array([1.3, 1.0, 1.1, 0.0]), goal, config)  # 0.32 m off
-    assert not waypoint_reached(np.array([1.0, 1.0, 1.0, np.radians(-6)]), goal, config)  # 11 degrees off
-    assert waypoint_reached(np.array([1.0, 1.0, 1.0, np.radians(5) + 2 * np.pi]), goal, config)  # a full turn
+    assert waypoint_reached([1.2, 1.0, 1.1], np.radians(-4), goal, config)  # 0.22 m, 9 degrees
+    assert not waypoint_reached([1.3, 1.0, 1.1], 0.0, goal, config)  # 0.32 m off
+    assert not waypoint_reached([1.0, 1.0, 1.0], np.radians(-6), goal, config)  # 11 degrees off
+    assert waypoint_reached([1.0, 1.0, 1.0], np.radians(5) + 2 * np.pi, goal, config)  # a full turn
 
 
 def test_one_sided_signing_error_names_signing(make_sim, tmp_path):
